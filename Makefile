@@ -1,0 +1,44 @@
+# Two commands matter: `make study` (the whole pipeline) and `make test` (the test suite).
+# Each creates .venv and installs the exact pins of constraints.txt on first use.
+PY      ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+
+.PHONY: venv test test-fast lint study smoke bench clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -c constraints.txt torch==2.13.0
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev]'
+	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
+	touch $(STAMP)
+
+# The README's test command: lint, then every test including the slow ones (CartPole, smoke pipeline).
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -m "slow or not slow" -q
+
+# Everything but the slow tests, for the edit-test loop.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow" -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+
+# The full study at paper scale: dvc repro over every stage in dvc.yaml.
+study: $(STAMP)
+	PATH=$(abspath $(BIN)):$$PATH $(BIN)/dvc repro
+
+# Every stage end to end at smoke size in a temporary copy (outputs kept under $$SMOKE_DIR when set).
+smoke: $(STAMP)
+	PATH=$(abspath $(BIN)):$$PATH $(BIN)/python -m aqrr.smoke
+
+bench: $(STAMP)
+	$(BIN)/aqrr bench
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache
