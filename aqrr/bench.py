@@ -1,0 +1,163 @@
+"""`aqrr bench`: throughput of the learner, measured, never asserted in a test.
+
+An agent-update is one env step plus one gradient step on a batch of 128, for one seed. The learner is timed
+through `aqrr.learner.train` itself (fixed scenario, from a fresh start), so the figure includes the env,
+replay, acting and the masked lockstep; the warm-up steps before `learning_starts` are excluded by timing
+only the steps after every seed has started learning.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+
+import torch
+
+from aqrr.config import preset
+from aqrr.nets import flops_per_forward
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads)"
+
+
+def update_flops(cfg, obs_dim: int = 10, n_actions: int = 5) -> int:
+    """FLOPs of one agent-update for one seed: act (1 row), online forward on s with its backward, online
+    forward on s' (the double-Q argmax), and the K target snapshots on s'. The backward counts the weight
+    gradients and the input gradients of every layer but the first (obs needs none)."""
+    sizes = (obs_dim, *cfg.hidden, n_actions)
+    B = cfg.batch_size
+    fwd = flops_per_forward(sizes, B)
+    backward = 2 * fwd - 2 * B * sizes[0] * sizes[1]
+    return flops_per_forward(sizes, 1) + fwd + backward + fwd + cfg.avg_k * fwd
+
+
+def matmul_reference(E: int = 100, B: int = 128, width: int = 64, repeats: int = 200) -> float:
+    """FLOP/s of torch.bmm at the learner's own shape ([E, B, 64] @ [E, 64, 64]): the attainable rate."""
+    a, b = torch.randn(E, B, width), torch.randn(E, width, width)
+    for _ in range(20):
+        torch.bmm(a, b)
+    times = []
+    for _ in range(5):
+        t = time.perf_counter()
+        for _ in range(repeats):
+            torch.bmm(a, b)
+        times.append(time.perf_counter() - t)
+    return 2 * E * B * width * width * repeats / statistics.median(times)
+
+
+def learner_rate(
+    name: str, E: int, steps: int, device: str = "cpu", learning_starts: int | None = None
+) -> float:
+    """Agent-updates/s of `train` for preset `name` with E seeds, over `steps` lockstep steps after warm-up:
+    two runs from the same start, one `steps` longer; their difference is timed (runs are deterministic)."""
+    from aqrr.learner import train
+
+    cfg = preset(name)
+    if learning_starts is not None:
+        cfg = cfg.replace(learning_starts=learning_starts)
+    warm = (
+        cfg.learning_starts + 200
+    )  # every seed has learnt for a while (redistribution stores at episode end)
+    seeds = list(range(E))
+    t = time.perf_counter()
+    r_warm = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm)
+    t_warm = time.perf_counter() - t
+    t = time.perf_counter()
+    r_all = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm + steps)
+    t_all = time.perf_counter() - t
+    updates = r_all.metrics["gradient_steps"] - r_warm.metrics["gradient_steps"]
+    return updates / max(t_all - t_warm, 1e-9)
+
+
+def sb3_rate(steps: int) -> float | None:
+    """SB3 DQN env-steps/s on the same env, net, batch and update frequency, single seed; None if absent."""
+    try:
+        import gymnasium as gym
+        from stable_baselines3 import DQN
+    except ImportError:
+        return None
+    cfg = preset("ddqn")
+    env = gym.make("aqrr/PathPlanning-v0", scenario="fixed")
+    model = DQN(
+        "MlpPolicy",
+        env,
+        learning_rate=cfg.lr,
+        buffer_size=cfg.buffer_size,
+        learning_starts=cfg.learning_starts,
+        batch_size=cfg.batch_size,
+        gamma=cfg.gamma,
+        train_freq=1,
+        gradient_steps=1,
+        target_update_interval=cfg.target_sync,
+        policy_kwargs={"net_arch": list(cfg.hidden)},
+        device="cpu",
+        seed=0,
+        verbose=0,
+    )
+    model.learn(total_timesteps=cfg.learning_starts + 100)
+    t = time.perf_counter()
+    model.learn(total_timesteps=steps, reset_num_timesteps=False)
+    return steps / (time.perf_counter() - t)
+
+
+def run_bench(quick: bool = False, as_json: bool = False, device: str = "cpu", seeds=(1, 10, 100)) -> dict:
+    from aqrr.envbench import benchmark_env
+
+    steps = {1: 400, 10: 200, 100: 60} if quick else {1: 3000, 10: 1500, 100: 400}
+    reference = matmul_reference()
+    results = []
+    for name in ("ddqn", "aqrr"):
+        flops = update_flops(preset(name))
+        for E in seeds:
+            n = steps.get(E, 200 if quick else 1000)
+            rate = learner_rate(name, E, n, device, learning_starts=200 if quick else None)
+            results.append(
+                {
+                    "preset": name,
+                    "seeds": E,
+                    "agent_updates_per_s": rate,
+                    "flop_utilization": rate * flops / reference,
+                    "flops_per_update": flops,
+                }
+            )
+            if not as_json:
+                print(
+                    f"{name:5s} E={E:<4d} {rate:12,.0f} agent-updates/s   "
+                    f"FLOP utilisation {results[-1]['flop_utilization']:.1%}"
+                )
+    env = benchmark_env(num_envs=100, scenario="random", steps=300 if quick else 2000)
+    sb3 = sb3_rate(300 if quick else 2000)
+    report = {
+        "machine": machine(),
+        "device": device,
+        "matmul_reference_flops": reference,
+        "results": results,
+        "env_steps_per_s": env,
+        "sb3_env_steps_per_s": sb3,
+    }
+    by = {(r["preset"], r["seeds"]): r["agent_updates_per_s"] for r in results}
+    if ("aqrr", 100) in by:
+        if ("aqrr", 1) in by:
+            report["aqrr_e100_over_e1"] = by[("aqrr", 100)] / by[("aqrr", 1)]
+        if sb3:
+            report["aqrr_e100_over_sb3"] = by[("aqrr", 100)] / sb3
+    if as_json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(f"matmul reference: {reference / 1e9:.1f} GFLOP/s; env: {env}; SB3 DQN: {sb3} env-steps/s")
+        for k in ("aqrr_e100_over_e1", "aqrr_e100_over_sb3"):
+            if k in report:
+                print(f"{k}: {report[k]:.1f}x")
+        print(f"machine: {report['machine']}")
+    return report

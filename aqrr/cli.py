@@ -1,0 +1,216 @@
+"""`aqrr train | evaluate | bench`: the command line over the Python API (aqrr.train, aqrr.evaluate)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from aqrr.config import PRESETS, ConfigError, preset
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def _override(text: str) -> tuple[str, str]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    return key, value
+
+
+def _parse_overrides(cfg, pairs):
+    """--set gamma=0.9 --set hidden=64,64: values are parsed by the type of the config field."""
+    fields = cfg.to_dict()
+    out = {}
+    for key, value in pairs:
+        if key not in fields:
+            raise ConfigError(f"unknown config field {key!r}; fields: {', '.join(fields)}")
+        current = fields[key]
+        try:
+            if isinstance(current, bool):
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                out[key] = value.lower() in ("true", "1")
+            elif isinstance(current, int):
+                out[key] = int(value)
+            elif isinstance(current, float):
+                out[key] = float(value)
+            elif isinstance(current, list):
+                out[key] = tuple(int(v) for v in value.split(","))
+            else:
+                out[key] = value
+        except ValueError:
+            raise ConfigError(f"{key}: cannot read {value!r} as {type(current).__name__}") from None
+    return cfg.replace(**out)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="aqrr",
+        description="AQRR-DDQN reproduction: train the DDQN family as a batch of seeds, evaluate greedily, "
+        "benchmark. Variants: " + ", ".join(PRESETS) + ".",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser(
+        "train",
+        help="train one variant on one scenario, all seeds at once",
+        description="Train SEEDS seeds (0..SEEDS-1, or --seed-list) of one variant in lockstep. "
+        "Writes config.json, episodes.parquet, weights.pt, checkpoint.pt, traces.json and "
+        "metrics.json into --out.",
+    )
+    t.add_argument("--variant", default="aqrr", help=f"preset: {', '.join(PRESETS)} (default aqrr)")
+    t.add_argument("--scenario", default="fixed", help="fixed or random (default fixed)")
+    t.add_argument("--seeds", type=_positive, default=1, help="number of seeds, 0..N-1 (default 1)")
+    t.add_argument("--seed-offset", type=int, default=0, help="first seed (default 0)")
+    t.add_argument(
+        "--episodes", type=_positive, default=None, help="episodes per seed (default: the preset's, 100)"
+    )
+    t.add_argument("--out", required=True, type=Path, help="run directory")
+    t.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    t.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.pt if there is one")
+    t.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        type=_override,
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a config field, e.g. --set gamma=0.9 (repeatable)",
+    )
+    t.add_argument(
+        "--trace-seeds", type=int, nargs="*", default=[0], help="seeds whose trajectories are kept"
+    )
+    t.add_argument(
+        "--trace-episodes",
+        type=int,
+        nargs="*",
+        default=None,
+        help="episodes whose trajectories are kept (default: first, quarter, half, last)",
+    )
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    e = sub.add_parser(
+        "evaluate",
+        help="greedy evaluation of a trained run",
+        description="Run every seed's greedy policy of a run on the fixed map or on held-out "
+        "random maps (seeds 2**31 + i, disjoint from training maps). Prints a summary; "
+        "--out writes the per-(seed, map) table as CSV or parquet.",
+    )
+    e.add_argument("run", type=Path, help="run directory written by `aqrr train`")
+    e.add_argument("--scenario", default=None, help="fixed or random (default: the run's)")
+    e.add_argument("--maps", type=_positive, default=100, help="held-out random maps (default 100)")
+    e.add_argument("--device", default="cpu")
+    e.add_argument("--out", type=Path, default=None, help="write the table here (.csv or .parquet)")
+
+    b = sub.add_parser(
+        "bench",
+        help="throughput benchmark (agent-updates/s, FLOP utilisation, env steps/s)",
+        description="Measures agent-updates/s (one env step + one gradient step on a batch) "
+        "for ddqn and aqrr at E = 1, 10, 100 seeds, a batched-matmul reference for FLOP "
+        "utilisation, the env's steps/s, and SB3 DQN when installed.",
+    )
+    b.add_argument("--quick", action="store_true", help="fewer steps: under a minute")
+    b.add_argument("--json", action="store_true", help="print the results as JSON")
+    b.add_argument("--device", default="cpu")
+    b.add_argument(
+        "--seeds", type=_positive, nargs="*", default=[1, 10, 100], help="E values (default 1 10 100)"
+    )
+    return parser
+
+
+def _train(args) -> None:
+    from aqrr.learner import train
+
+    cfg = preset(args.variant)
+    if args.episodes is not None:
+        cfg = cfg.replace(episodes=args.episodes)
+    cfg = _parse_overrides(cfg, args.overrides)
+    seeds = list(range(args.seed_offset, args.seed_offset + args.seeds))
+    n = cfg.episodes
+    trace_episodes = (
+        args.trace_episodes if args.trace_episodes is not None else sorted({0, n // 4, n // 2, n - 1})
+    )
+    result = train(
+        cfg,
+        seeds,
+        scenario=args.scenario,
+        out=args.out,
+        device=args.device,
+        resume=args.resume,
+        progress=not args.quiet,
+        trace_seeds=args.trace_seeds,
+        trace_episodes=trace_episodes,
+    )
+    print(json.dumps(result.metrics, indent=2))
+
+
+def _evaluate(args) -> None:
+    from aqrr.evaluate import evaluate, held_out_map_seeds
+
+    run_config = args.run / "config.json"
+    if not run_config.exists():
+        raise ConfigError(f"{args.run} is not a run directory (no config.json)")
+    scenario = args.scenario or json.loads(run_config.read_text())["scenario"]
+    if args.out is not None and args.out.suffix not in (".csv", ".parquet"):
+        raise ConfigError(f"--out must end in .csv or .parquet, got {args.out.name}")
+    result = evaluate(args.run, scenario, held_out_map_seeds(args.maps), device=args.device)
+    t = result.table
+    print(
+        json.dumps(
+            {
+                "rollouts": len(t),
+                "success_rate": float(t["success"].mean()),
+                "collision_rate": float(t["collision"].mean()),
+                "median_optimality_ratio": float(t["optimality_ratio"].median()),
+                "mean_steps": float(t["steps"].mean()),
+            },
+            indent=2,
+        )
+    )
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        t.to_csv(args.out, index=False) if args.out.suffix == ".csv" else t.to_parquet(args.out, index=False)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "train":
+            _train(args)
+        elif args.command == "evaluate":
+            _evaluate(args)
+        else:
+            from aqrr.bench import run_bench
+
+            run_bench(quick=args.quick, as_json=args.json, device=args.device, seeds=args.seeds)
+    except ConfigError as err:
+        print(f"aqrr {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(
+            f"aqrr {args.command}: interrupted (the last checkpoint is kept; rerun with --resume)",
+            file=sys.stderr,
+        )
+        return 130
+    except Exception as err:  # one line for the user, not a traceback, for the errors we expect
+        from aqrr.learner import TrainingDiverged
+
+        if isinstance(err, TrainingDiverged):
+            print(f"aqrr {args.command}: error: {err}; the last checkpoint is kept", file=sys.stderr)
+            return 1
+        raise
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,192 @@
+"""One flat config for the whole DDQN family; variants are named presets of it.
+
+Defaults are the paper's Table 1 (and §3.2 for the network). Every field the paper leaves open says so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, fields
+
+REDISTRIBUTION_MODES = ("off", "paper")
+SELECTION_MODES = ("uniform", "reward_prioritized", "classified")
+
+
+class ConfigError(ValueError):
+    """A config value outside its allowed range; the message is one line meant for the user."""
+
+
+@dataclass(frozen=True)
+class Config:
+    # --- the target ---------------------------------------------------------------------------------
+    gamma: float = 0.6
+    """Discount factor γ (paper Table 1: 'reward attenuation factor' 0.6)."""
+    n_step: int = 1
+    """Steps n of the n-step return (MS-DDQN). 1 is one-step DDQN. The paper does not give n for MS-DDQN;
+    its presets use 3 (our choice)."""
+    avg_k: int = 1
+    """K of the averaged target Q (§3.2.1): mean over the K most recent target snapshots. 1 is plain DDQN;
+    the paper's AQRR uses 5."""
+    redistribution: str = "off"
+    """'off', or 'paper': Formula 8 r'_t = r_t + Σ_k γ^k r_{t+k} replaces the stored reward at episode end,
+    used literally in Formula 9 (it double-counts the future: see docs/learner.md)."""
+    target_sync: int = 100
+    """C: gradient steps between copies of the online net into the target (Table 1: 100). Every copy is also
+    a snapshot for the averaged target."""
+
+    # --- experience selection ----------------------------------------------------------------------
+    selection: str = "uniform"
+    """'uniform'; 'reward_prioritized' (§3.2.3, AQRR); or 'classified' (ECMS-DDQN's two pools)."""
+    expand_c: float = 1.5
+    """Expansion factor c ≥ 1: reward-prioritized selection draws ⌈l·c⌉ candidates (Table 1: 1.5)."""
+    top_h: float = 0.5
+    """Selection probability h in [0, 1]: the share of the batch taken from the top rewards (Table 1: 0.5)."""
+    ecms_share_min: float = 0.1
+    """Lower clip of the obstacle pool's share of a batch under 'classified' (our assumption)."""
+    ecms_share_max: float = 0.9
+    """Upper clip of the obstacle pool's share of a batch under 'classified' (our assumption)."""
+    ecms_loss_decay: float = 0.99
+    """Decay of the running (exponential) mean of each pool's TD loss under 'classified' (our assumption)."""
+
+    # --- optimisation ------------------------------------------------------------------------------
+    lr: float = 1e-3
+    """Adam learning rate (Table 1: 0.001)."""
+    batch_size: int = 128
+    """l: transitions per gradient step (Table 1: 128)."""
+    buffer_size: int = 20_000
+    """Replay capacity per seed (Table 1: 20,000); FIFO once full."""
+    learning_starts: int = 500
+    """Stored transitions a seed needs before its first gradient step (Table 1: 'minimum exploration
+    number' 500)."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer widths of the ReLU MLP (§3.2: 10-64-64-5)."""
+
+    # --- exploration and episodes ------------------------------------------------------------------
+    episodes: int = 100
+    """Episodes per training (Table 1: 100)."""
+    max_episode_steps: int = 1000
+    """Time limit: an episode is truncated (not terminated) after this many steps (Table 1: 1000)."""
+    eps_start: float = 0.99
+    """ε of episode 0 (Table 1: 0.99)."""
+    eps_end: float = 0.01
+    """Floor of ε (Table 1: 0.01)."""
+    eps_decay_episodes: float = 90
+    """ε decays exponentially per episode, ε_e = max(ε_end, ε_start·(ε_end/ε_start)^(e/this)), reaching the
+    floor at this episode. The paper gives no schedule (our choice)."""
+
+    # --- environment and plumbing ------------------------------------------------------------------
+    collision_terminates: bool = True
+    """Whether a collision ends the episode (the issue's default; the paper implies it)."""
+    checkpoint_every: int = 10
+    """Write a resumable checkpoint each time every seed has finished another this many episodes."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        self.validate()
+
+    def validate(self) -> None:
+        def need(ok: bool, message: str) -> None:
+            if not ok:
+                raise ConfigError(message)
+
+        need(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
+        need(self.n_step >= 1, f"n_step must be >= 1, got {self.n_step}")
+        need(self.avg_k >= 1, f"avg_k (K) must be >= 1, got {self.avg_k}")
+        need(
+            self.redistribution in REDISTRIBUTION_MODES,
+            f"redistribution must be one of {', '.join(REDISTRIBUTION_MODES)}, got {self.redistribution!r}",
+        )
+        need(
+            self.selection in SELECTION_MODES,
+            f"selection must be one of {', '.join(SELECTION_MODES)}, got {self.selection!r}",
+        )
+        need(self.target_sync >= 1, f"target_sync (C) must be >= 1, got {self.target_sync}")
+        need(self.expand_c >= 1.0, f"expand_c (c) must be >= 1, got {self.expand_c}")
+        need(0.0 <= self.top_h <= 1.0, f"top_h (h) must be in [0, 1], got {self.top_h}")
+        need(
+            0.0 <= self.ecms_share_min <= self.ecms_share_max <= 1.0,
+            "ecms_share_min and ecms_share_max must satisfy 0 <= min <= max <= 1",
+        )
+        need(
+            0.0 <= self.ecms_loss_decay < 1.0,
+            f"ecms_loss_decay must be in [0, 1), got {self.ecms_loss_decay}",
+        )
+        need(self.lr > 0, f"lr must be > 0, got {self.lr}")
+        need(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
+        need(self.buffer_size >= 1, f"buffer_size must be >= 1, got {self.buffer_size}")
+        need(
+            self.batch_size <= self.buffer_size,
+            f"batch_size ({self.batch_size}) must not exceed buffer_size ({self.buffer_size})",
+        )
+        need(
+            math.ceil(self.batch_size * self.expand_c) <= self.buffer_size
+            or self.selection != "reward_prioritized",
+            f"the expanded batch ceil(batch_size*expand_c) must not exceed buffer_size ({self.buffer_size})",
+        )
+        need(
+            1 <= self.learning_starts <= self.buffer_size,
+            f"learning_starts must be in [1, buffer_size], got {self.learning_starts}",
+        )
+        need(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), "hidden must be positive widths")
+        need(self.episodes >= 1, f"episodes must be >= 1, got {self.episodes}")
+        need(self.max_episode_steps >= 1, f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
+        need(
+            0.0 <= self.eps_end <= self.eps_start <= 1.0,
+            "epsilon must satisfy 0 <= eps_end <= eps_start <= 1",
+        )
+        need(self.eps_decay_episodes > 0, f"eps_decay_episodes must be > 0, got {self.eps_decay_episodes}")
+        need(self.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+
+    def replace(self, **overrides) -> Config:
+        unknown = set(overrides) - {f.name for f in fields(self)}
+        if unknown:
+            raise ConfigError(f"unknown config field(s): {', '.join(sorted(unknown))}")
+        return dataclasses.replace(self, **overrides)
+
+    def epsilon(self, episode):
+        """ε for a (numpy array of) episode index(es), per-episode exponential decay."""
+        import numpy as np
+
+        decay = (self.eps_end / self.eps_start) ** (
+            np.asarray(episode, dtype=np.float64) / self.eps_decay_episodes
+        )
+        return (
+            np.maximum(self.eps_end, self.eps_start * decay) if self.eps_start > 0 else np.zeros_like(decay)
+        )
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Config:
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+_BASE = Config()
+
+PRESETS: dict[str, Config] = {
+    "ddqn": _BASE,
+    "ms_ddqn": _BASE.replace(n_step=3),
+    "ecms_ddqn": _BASE.replace(n_step=3, selection="classified"),
+    "avg_only": _BASE.replace(avg_k=5),
+    "redist_only": _BASE.replace(redistribution="paper"),
+    "prio_only": _BASE.replace(selection="reward_prioritized"),
+    "aqrr": _BASE.replace(avg_k=5, redistribution="paper", selection="reward_prioritized", n_step=1),
+}
+"""The study's variants. The four the paper compares are ddqn, ms_ddqn, ecms_ddqn and aqrr."""
+
+PAPER_VARIANTS = ("ddqn", "ms_ddqn", "ecms_ddqn", "aqrr")
+
+
+def preset(name: str) -> Config:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown variant {name!r}; choose one of: {', '.join(PRESETS)}")
+    return PRESETS[name]

@@ -1,0 +1,72 @@
+"""Throughput of the vector env: ``benchmark_env`` (env-steps/s) and ``benchmark_maps`` (map generation)."""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+
+from aqrr import scenarios
+from aqrr.env import PathPlanningVectorEnv
+
+
+def benchmark_env(
+    num_envs: int = 100,
+    scenario: str = "random",
+    steps: int = 2000,
+    seed: int = 0,
+    repeats: int = 3,
+    collision_terminates: bool = True,
+) -> dict:
+    """Aggregated env-steps/s (num_envs * steps / seconds, median of ``repeats``) under uniformly random
+    actions, autoresets included. Random actions end episodes after about 20 steps, so on ``random`` the
+    map generation of the resets weighs a lot; ``collision_terminates=False`` measures the stepping alone
+    (episodes then end only by truncation or by luck at the goal)."""
+    env = PathPlanningVectorEnv(
+        num_envs=num_envs, scenario=scenario, collision_terminates=collision_terminates
+    )
+    actions = np.random.default_rng(seed).integers(0, env.single_action_space.n, size=(steps, num_envs))
+    rates, cpu_rates, resets = [], [], 0
+    for rep in range(repeats):
+        env.reset(seed=seed + rep * num_envs)
+        resets = 0
+        t0, c0 = time.perf_counter(), time.process_time()
+        for a in actions:
+            resets += int(env.step(a)[4]["autoreset"].sum())
+        rates.append(num_envs * steps / (time.perf_counter() - t0))
+        cpu_rates.append(num_envs * steps / (time.process_time() - c0))
+    return {
+        "scenario": scenario,
+        "collision_terminates": collision_terminates,
+        "num_envs": num_envs,
+        "steps": steps,
+        "repeats": repeats,
+        "env_steps_per_s": statistics.median(rates),
+        "env_steps_per_s_all": rates,
+        # Per second of this process's CPU time: what wall time would be on an idle machine (shared boxes).
+        "env_steps_per_cpu_s": statistics.median(cpu_rates),
+        "resets_per_1000_env_steps": 1000.0 * resets / (num_envs * steps),
+        "n_obstacles": scenarios.MAX_OBSTACLES,  # obstacle slots every step is computed against
+    }
+
+
+def benchmark_maps(n_maps: int = 2000, first_seed: int = 2**40) -> dict:
+    """Mean time to generate one accepted random map, bypassing the cache (seeds no one else uses)."""
+    generate = scenarios._random_map.__wrapped__
+    t0, c0 = time.perf_counter(), time.process_time()
+    for s in range(first_seed, first_seed + n_maps):
+        generate(s)
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {
+        "n_maps": n_maps,
+        "ms_per_map": 1000.0 * seconds / n_maps,
+        "cpu_ms_per_map": 1000.0 * cpu / n_maps,
+    }
+
+
+if __name__ == "__main__":  # pragma: no cover
+    for sc in scenarios.SCENARIOS:
+        print(benchmark_env(scenario=sc))
+    print(benchmark_env(scenario="random", collision_terminates=False))
+    print(benchmark_maps())

@@ -1,0 +1,117 @@
+"""Greedy evaluation: every seed's final policy on a list of maps, all in one batched rollout."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from aqrr.config import ConfigError
+from aqrr.nets import q_values
+
+HELD_OUT_BASE = 2**31
+"""Training maps are drawn from [0, 2**31); held-out evaluation maps are named by seeds from here on."""
+
+
+def held_out_map_seeds(count: int, base: int = HELD_OUT_BASE) -> list[int]:
+    return [base + i for i in range(count)]
+
+
+@dataclass
+class EvalResult:
+    table: pd.DataFrame
+    """One row per (seed, map_seed): seed, map_seed (-1 = fixed map), success, collision, truncated, steps,
+    return, path_length, shortest_path, optimality_ratio (path_length / shortest_path; NaN unless success)."""
+    paths: list[np.ndarray]
+    """Robot positions [steps + 1, 2] of each row's rollout, in table order."""
+
+
+def load_weights(run_dir: str | Path, device="cpu") -> dict:
+    path = Path(run_dir) / "weights.pt"
+    if not path.exists():
+        raise ConfigError(f"no weights.pt in {run_dir}: train first (aqrr train --out {run_dir})")
+    return torch.load(path, weights_only=False, map_location=device)
+
+
+def evaluate(
+    run_dir,
+    scenario: str = "fixed",
+    map_seeds=None,
+    device: str = "cpu",
+    max_steps: int | None = None,
+    weights: dict | None = None,
+) -> EvalResult:
+    """Run every seed's greedy policy once on each map: the fixed map, or the random maps of map_seeds."""
+    from aqrr.env import PathPlanningVectorEnv
+    from aqrr.geometry import shortest_path
+    from aqrr.scenarios import SCENARIOS, make_map
+
+    if scenario not in SCENARIOS:
+        raise ConfigError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
+    if scenario == "random" and not map_seeds:
+        raise ConfigError("scenario 'random' needs map seeds to evaluate on")
+    map_list = [-1] if scenario == "fixed" else [int(m) for m in map_seeds]
+    w = weights if weights is not None else load_weights(run_dir, device)
+    params = [p.to(device) for p in w["params"]]
+    seeds, cfg = w["seeds"], w["config"]
+    E, M = len(seeds), len(map_list)
+    max_steps = max_steps or cfg["max_episode_steps"]
+
+    env = PathPlanningVectorEnv(
+        num_envs=E * M,
+        scenario=scenario,
+        max_episode_steps=max_steps,
+        collision_terminates=cfg["collision_terminates"],
+    )
+    options = None if scenario == "fixed" else {"map_seeds": np.tile(map_list, E)}
+    obs, _ = env.reset(seed=0, options=options)  # the map seed fixes the map; the env seed is then unused
+    running = np.ones(E * M, bool)
+    result = {
+        k: np.zeros(E * M, dtype)
+        for k, dtype in (
+            ("success", bool),
+            ("collision", bool),
+            ("truncated", bool),
+            ("steps", int),
+            ("return", float),
+        )
+    }
+    track = [env.positions.copy()]
+    while running.any():
+        with torch.no_grad():
+            x = torch.as_tensor(obs, device=device).view(E, M, -1)
+            action = q_values(params, x).argmax(-1).view(-1).cpu().numpy()
+        obs, reward, terminated, truncated, info = env.step(action)
+        result["return"][running] += reward[running]
+        result["steps"][running] += 1
+        track.append(np.where(running[:, None], env.positions, track[-1]))
+        done = running & (terminated | truncated)
+        result["success"][done] = np.asarray(info["success"])[done]
+        result["collision"][done] = np.asarray(info["collision"])[done]
+        result["truncated"][done] = (truncated & ~terminated)[done]
+        running &= ~done
+    track = np.stack(track, axis=1)  # [E*M, T+1, 2]
+    paths = [track[i, : result["steps"][i] + 1] for i in range(E * M)]
+    path_length = np.array([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in paths])
+
+    radius = env.robot_radius
+    shortest = {}
+    for m in map_list:
+        the_map = make_map(scenario, None if m < 0 else m)
+        shortest[m] = shortest_path(the_map.start, the_map.goal, the_map.obstacles, radius)[0]
+    table = pd.DataFrame(
+        {
+            "seed": np.repeat(seeds, M),
+            "map_seed": np.tile(map_list, E),
+            **result,
+            "path_length": path_length,
+            "shortest_path": [shortest[m] for m in np.tile(map_list, E)],
+        }
+    )
+    ratio = table["path_length"] / table["shortest_path"]
+    table["optimality_ratio"] = np.where(table["success"], ratio, math.nan)
+    return EvalResult(table, paths)

@@ -1,0 +1,462 @@
+"""The DDQN family, trained as a batch of seeds in lockstep.
+
+One learner, orthogonal switches (aqrr.config.Config): n-step returns, the averaged target of K snapshots,
+the paper's reward redistribution, and three batch-selection rules. Every tensor carries a leading seed axis
+E; seed e sees only its own env, replay, network and optimiser slice, so a batch of E seeds computes E
+independent trainings at once. A seed that has not yet stored `learning_starts` transitions, or that has
+finished its episodes, is masked out of the update and stays exactly frozen.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pickle
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import torch
+from tqdm.auto import tqdm
+
+from aqrr.config import Config, ConfigError
+from aqrr.nets import StackedAdam, flatten, init_params, q_values, unflatten
+from aqrr.replay import EpisodeStager, Replay
+
+PATH_PLANNING = "aqrr/PathPlanning-v0"
+EPISODE_COLUMNS = (
+    "seed",
+    "episode",
+    "return",
+    "steps",
+    "success",
+    "collision",
+    "truncated",
+    "path_length",
+    "epsilon",
+    "mean_loss",
+    "mean_q",
+    "wall_time",
+)
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or inf; the last checkpoint is kept."""
+
+
+class StoppedEarly(RuntimeError):
+    """Raised by train(stop_after_checkpoints=n): the run stopped as if killed right after a checkpoint."""
+
+
+def _seed_state(seeds) -> int:
+    return int(np.random.SeedSequence([int(s) for s in seeds]).generate_state(1)[0])
+
+
+class Learner:
+    """Networks, averaged-target snapshots, optimiser and replay of E seeds."""
+
+    def __init__(self, cfg: Config, seeds, obs_dim: int, n_actions: int, device="cpu"):
+        self.cfg, self.device = cfg, torch.device(device)
+        E, K = len(seeds), cfg.avg_k
+        self.sizes = (obs_dim, *cfg.hidden, n_actions)
+        self.flat = flatten(init_params(seeds, self.sizes, device)).requires_grad_()
+        # Snapshots [E, K, P]: the initial target copy is the first; each target sync adds one.
+        self.snap_flat = self.flat.detach()[:, None].repeat(1, K, 1)
+        self.snap_count = torch.ones(E, dtype=torch.long, device=device)
+        self.grad_steps = torch.zeros(E, dtype=torch.long, device=device)
+        self.opt = StackedAdam([self.flat], cfg.lr)
+        self.replay = Replay(cfg, E, obs_dim, device)
+        self.generator = torch.Generator(device=self.device).manual_seed(_seed_state(seeds))
+        self.n_actions = n_actions
+
+    @property
+    def online(self) -> list[torch.Tensor]:
+        return unflatten(self.flat, self.sizes)
+
+    @property
+    def snapshots(self) -> list[torch.Tensor]:
+        return unflatten(self.snap_flat, self.sizes)
+
+    # --- acting --------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, epsilon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ε-greedy actions [E] and max_a Q(s, a) [E] for observations [E, obs_dim]."""
+        x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)[:, None, :]
+        q = q_values(self.online, x)[:, 0]
+        E = q.shape[0]
+        explore = torch.rand(E, generator=self.generator, device=self.device) < torch.as_tensor(
+            epsilon, device=self.device
+        )
+        random_action = torch.randint(0, self.n_actions, (E,), generator=self.generator, device=self.device)
+        action = torch.where(explore, random_action, q.argmax(1))
+        return action.cpu().numpy(), q.max(1).values.cpu().numpy()
+
+    # --- the target ----------------------------------------------------------------------------------
+    @torch.no_grad()
+    def averaged_target(self, next_obs: torch.Tensor, next_action: torch.Tensor) -> torch.Tensor:
+        """Q̂(s', a') averaged over each seed's valid snapshots (Formula 5); K = 1 is the plain target net."""
+        E, B, D = next_obs.shape
+        K = self.cfg.avg_k
+        params = unflatten(self.snap_flat.view(E * K, -1), self.sizes)
+        x = next_obs[:, None].expand(E, K, B, D).reshape(E * K, B, D)
+        q = q_values(params, x).view(E, K, B, -1)
+        q = q.gather(3, next_action[:, None, :, None].expand(E, K, B, 1))[..., 0]
+        n_valid = self.snap_count.clamp_max(K)
+        weight = (torch.arange(K, device=self.device)[None, :] < n_valid[:, None]) / n_valid[:, None]
+        return (q * weight[:, :, None]).sum(1)
+
+    @torch.no_grad()
+    def target(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Double-Q: y = R + discount · Q̂(s', argmax_a Q_online(s', a)), discount = γ^m (1 − terminated)."""
+        next_action = q_values(self.online, batch["next_obs"]).argmax(-1)
+        return batch["reward"] + batch["discount"] * self.averaged_target(batch["next_obs"], next_action)
+
+    # --- learning ------------------------------------------------------------------------------------
+    def gradients(self, batch: dict[str, torch.Tensor], active: torch.Tensor):
+        """Per-seed MSE [E], squared TD errors [E, B] and the gradients of Σ_e active_e · MSE_e."""
+        q = q_values(self.online, batch["obs"]).gather(2, batch["action"][..., None])[..., 0]
+        td2 = (q - self.target(batch)) ** 2
+        per_seed = td2.mean(1)
+        grads = torch.autograd.grad((per_seed * active).sum(), [self.flat])
+        return per_seed.detach(), td2.detach(), grads
+
+    def learn(self, active: torch.Tensor, batch: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """One gradient step for the seeds in `active` [E] bool; returns their losses [E]."""
+        batch = self.replay.sample(self.generator) if batch is None else batch
+        loss, td2, grads = self.gradients(batch, active.float())
+        if not bool(torch.isfinite(loss[active]).all()):
+            bad = torch.nonzero(active & ~torch.isfinite(loss)).flatten().tolist()
+            raise TrainingDiverged(f"loss is NaN or inf for seed index(es) {bad}")
+        self.opt.step(grads, active)
+        self.grad_steps += active.long()
+        self._sync(active & (self.grad_steps % self.cfg.target_sync == 0))
+        self.replay.observe_td(batch, td2, active)
+        return loss
+
+    @torch.no_grad()
+    def _sync(self, due: torch.Tensor) -> None:
+        """Target sync = a new snapshot, written over the oldest of the K."""
+        e = torch.nonzero(due).flatten()
+        if len(e) == 0:
+            return
+        self.snap_flat[e, self.snap_count[e] % self.cfg.avg_k] = self.flat.detach()[e]
+        self.snap_count[e] += 1
+
+    def weights(self) -> list[torch.Tensor]:
+        return unflatten(self.flat.detach().clone(), self.sizes)
+
+    def state_dict(self) -> dict:
+        return {
+            "online": self.flat.detach(),
+            "snapshots": self.snap_flat,
+            "snap_count": self.snap_count,
+            "grad_steps": self.grad_steps,
+            "opt": self.opt.state_dict(),
+            "replay": self.replay.state_dict(),
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        with torch.no_grad():
+            self.flat.copy_(state["online"])
+            self.snap_flat.copy_(state["snapshots"])
+        self.snap_count.copy_(state["snap_count"])
+        self.grad_steps.copy_(state["grad_steps"])
+        self.opt.load_state_dict(state["opt"])
+        self.replay.load_state_dict(state["replay"])
+        self.generator.set_state(state["generator"])
+
+
+# --- the training loop -----------------------------------------------------------------------------
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path | None
+    episodes: pd.DataFrame
+    metrics: dict
+    weights: list[torch.Tensor]
+    traces: list[dict]
+
+
+def make_env(env_id: str, n_envs: int, scenario: str, cfg: Config):
+    if env_id == PATH_PLANNING:
+        from aqrr.env import PathPlanningVectorEnv
+        from aqrr.scenarios import SCENARIOS
+
+        if scenario not in SCENARIOS:
+            raise ConfigError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
+        return PathPlanningVectorEnv(
+            num_envs=n_envs,
+            scenario=scenario,
+            max_episode_steps=cfg.max_episode_steps,
+            collision_terminates=cfg.collision_terminates,
+        )
+    return gym.make_vec(
+        env_id, num_envs=n_envs, vectorization_mode="sync", max_episode_steps=cfg.max_episode_steps
+    )
+
+
+def check_seeds(seeds) -> list[int]:
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ConfigError("seeds must be a non-empty list of integers")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError("seeds must be distinct")
+    if min(seeds) < 0:
+        raise ConfigError("seeds must be >= 0")
+    return seeds
+
+
+def _atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+class _Loop:
+    """The loop's own counters, all [E] numpy arrays or plain lists, so a checkpoint can hold them."""
+
+    def __init__(self, E: int):
+        self.episode = np.zeros(E, np.int64)  # finished episodes
+        self.ep_return = np.zeros(E)
+        self.ep_steps = np.zeros(E, np.int64)
+        self.ep_path = np.zeros(E)
+        self.ep_loss = np.zeros(E)
+        self.ep_loss_n = np.zeros(E, np.int64)
+        self.ep_q = np.zeros(E)
+        self.ep_start_step = np.zeros(E, np.int64)
+        self.was_done = np.zeros(E, bool)  # the previous step ended an episode: this step is a reset step
+        self.global_step = 0
+        self.elapsed = 0.0
+        self.checkpoint_level = 0
+        self.rows: list[dict] = []
+        self.traces: list[dict] = []
+        self.open_traces: dict[int, dict] = {}
+
+
+def train(
+    cfg: Config,
+    seeds,
+    scenario: str = "fixed",
+    out: str | Path | None = None,
+    device: str = "cpu",
+    resume: bool = False,
+    progress: bool = True,
+    trace_seeds=(),
+    trace_episodes=(),
+    env_id: str = PATH_PLANNING,
+    stop_after_checkpoints: int | None = None,
+    max_steps: int | None = None,
+) -> TrainResult:
+    """Train every seed in `seeds` for cfg.episodes episodes of `scenario`, all at once.
+
+    Writes, when `out` is given: config.json, episodes.parquet, weights.pt, checkpoint.pt, metrics.json and
+    traces.json (the positions of the traced (seed, episode) pairs). With resume=True a checkpoint in `out`
+    is continued, and the result is identical to an uninterrupted run. `stop_after_checkpoints` stops early
+    after that many checkpoints (to test resuming); `max_steps` stops after that many lockstep steps
+    (benchmarks; the result then covers only the finished episodes).
+    """
+    seeds = check_seeds(seeds)
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError("device 'cuda' requested but CUDA is not available; use --device cpu")
+    env = make_env(env_id, len(seeds), scenario, cfg)
+    obs_dim = int(np.prod(env.single_observation_space.shape))
+    n_actions = int(env.single_action_space.n)
+    E = len(seeds)
+    run = {"config": cfg.to_dict(), "seeds": seeds, "scenario": scenario, "env_id": env_id, "device": device}
+    out = Path(out) if out is not None else None
+    ckpt_path = out / "checkpoint.pt" if out is not None else None
+
+    learner = Learner(cfg, seeds, obs_dim, n_actions, device)
+    stager = EpisodeStager(E, cfg.max_episode_steps, obs_dim, cfg.n_step, cfg.gamma, cfg.redistribution)
+    loop = _Loop(E)
+    trace_seeds = {seeds.index(s) for s in trace_seeds if s in seeds}
+    trace_episodes = set(int(e) for e in trace_episodes)
+
+    if resume and ckpt_path is not None and ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, weights_only=False, map_location=device)
+        if ckpt["run"] != run:
+            diff = sorted(k for k in run if ckpt["run"].get(k) != run[k])
+            if "config" in diff:
+                diff += [k for k in run["config"] if ckpt["run"]["config"].get(k) != run["config"][k]]
+            raise ConfigError(f"--resume: {out} holds a run with a different setup ({', '.join(diff)})")
+        learner.load_state_dict(ckpt["learner"])
+        stager.load_state_dict(ckpt["stager"])
+        loop = ckpt["loop"]
+        env = pickle.loads(ckpt["env"])
+        obs = ckpt["obs"]
+    else:
+        obs, _ = env.reset(seed=seeds)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        _atomic_write(out / "config.json", lambda p: p.write_text(json.dumps(run, indent=2)))
+
+    positions = getattr(env, "positions", None)
+    prev_pos = None if positions is None else positions.copy()
+    has_trace = positions is not None
+    bar = tqdm(
+        total=E * cfg.episodes,
+        initial=int(loop.episode.sum()),
+        disable=not progress,
+        desc=f"train {scenario}",
+        unit="ep",
+        smoothing=0.05,
+    )
+    t0 = time.perf_counter() - loop.elapsed
+    checkpoints_written = 0
+
+    def save_checkpoint() -> None:
+        loop.elapsed = time.perf_counter() - t0
+        state = {
+            "run": run,
+            "learner": learner.state_dict(),
+            "stager": stager.state_dict(),
+            "loop": loop,
+            "env": pickle.dumps(env),
+            "obs": obs,
+        }
+        _atomic_write(ckpt_path, lambda p: torch.save(state, p))
+
+    while (active := loop.episode < cfg.episodes).any() and (
+        max_steps is None or loop.global_step < max_steps
+    ):
+        epsilon = cfg.epsilon(loop.episode)
+        action, max_q = learner.act(obs, epsilon)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        terminated, truncated = np.asarray(terminated, bool), np.asarray(truncated, bool)
+        # Under NEXT_STEP autoreset the step after an episode's end only resets: never store or count it.
+        live = active & ~loop.was_done
+        done = terminated | truncated
+        obstacle = np.asarray(info.get("near_obstacle", np.zeros(E, bool))) | np.asarray(
+            info.get("collision", np.zeros(E, bool))
+        )
+        stager.push(live, obs, action, reward, next_obs, terminated, obstacle)
+        ended = live & done
+        learner.replay.add(*stager.release(ended))
+
+        loop.ep_return[live] += reward[live]
+        loop.ep_steps[live] += 1
+        loop.ep_q[live] += max_q[live]
+        if has_trace:
+            new_pos = env.positions
+            loop.ep_path[live] += np.linalg.norm(new_pos[live] - prev_pos[live], axis=1)
+            for e in trace_seeds:
+                if live[e] and int(loop.episode[e]) in trace_episodes:
+                    tr = loop.open_traces.setdefault(e, _new_trace(env, e, seeds[e], loop, prev_pos[e]))
+                    tr["positions"].append([float(v) for v in new_pos[e]])
+            prev_pos = new_pos.copy()
+
+        learning = live & (learner.replay.size >= cfg.learning_starts)
+        if learning.any():
+            loss = learner.learn(torch.from_numpy(learning).to(learner.device)).cpu().numpy()
+            loop.ep_loss[learning] += loss[learning]
+            loop.ep_loss_n[learning] += 1
+
+        for e in np.flatnonzero(ended):
+            row = _episode_row(
+                loop, e, seeds[e], info, terminated, truncated, epsilon, time.perf_counter() - t0
+            )
+            row["path_length"] = row["path_length"] if has_trace else math.nan
+            loop.rows.append(row)
+            if e in loop.open_traces:
+                loop.traces.append(loop.open_traces.pop(e))
+            loop.episode[e] += 1
+            loop.ep_return[e] = loop.ep_steps[e] = loop.ep_path[e] = loop.ep_loss[e] = loop.ep_loss_n[e] = 0
+            loop.ep_q[e] = 0
+            loop.ep_start_step[e] = loop.global_step + 1
+        bar.update(int(ended.sum()))
+        loop.was_done = done & live
+        loop.global_step += 1
+        obs = next_obs
+
+        level = int(loop.episode.min()) // cfg.checkpoint_every
+        if ckpt_path is not None and level > loop.checkpoint_level and (loop.episode < cfg.episodes).any():
+            loop.checkpoint_level = level
+            save_checkpoint()
+            checkpoints_written += 1
+            if stop_after_checkpoints is not None and checkpoints_written >= stop_after_checkpoints:
+                bar.close()
+                raise StoppedEarly(f"stopped after {checkpoints_written} checkpoint(s), as asked")
+    bar.close()
+
+    loop.elapsed = time.perf_counter() - t0
+    episodes = pd.DataFrame(loop.rows, columns=list(EPISODE_COLUMNS)).sort_values(["seed", "episode"])
+    episodes = episodes.reset_index(drop=True)
+    metrics = summarise(episodes, loop, learner, E)
+    weights = learner.weights()
+    if out is not None:
+        save_checkpoint()
+        _atomic_write(out / "episodes.parquet", lambda p: episodes.to_parquet(p, index=False))
+        _atomic_write(
+            out / "weights.pt",
+            lambda p: torch.save(
+                {
+                    "seeds": seeds,
+                    "config": cfg.to_dict(),
+                    "obs_dim": obs_dim,
+                    "n_actions": n_actions,
+                    "params": weights,
+                },
+                p,
+            ),
+        )
+        _atomic_write(out / "traces.json", lambda p: p.write_text(json.dumps(loop.traces)))
+        _atomic_write(out / "metrics.json", lambda p: p.write_text(json.dumps(metrics, indent=2)))
+    return TrainResult(out, episodes, metrics, weights, loop.traces)
+
+
+def _new_trace(env, e: int, seed: int, loop: _Loop, start_pos) -> dict:
+    count = int(env.obstacle_counts[e])
+    return {
+        "seed": seed,
+        "episode": int(loop.episode[e]),
+        "global_step_start": int(loop.ep_start_step[e]),
+        "map_seed": int(env.map_seeds[e]),
+        "obstacles": env.obstacles[e, :count].tolist(),
+        "start": [float(v) for v in env.starts[e]],
+        "goal": [float(v) for v in env.goals[e]],
+        "positions": [[float(v) for v in start_pos]],
+    }
+
+
+def _episode_row(loop: _Loop, e: int, seed: int, info, terminated, truncated, epsilon, wall: float) -> dict:
+    success = bool(np.asarray(info["success"])[e]) if "success" in info else False
+    collision = bool(np.asarray(info["collision"])[e]) if "collision" in info else False
+    n = loop.ep_loss_n[e]
+    return {
+        "seed": seed,
+        "episode": int(loop.episode[e]),
+        "return": float(loop.ep_return[e]),
+        "steps": int(loop.ep_steps[e]),
+        "success": success,
+        "collision": collision,
+        "truncated": bool(truncated[e] and not terminated[e]),
+        "path_length": float(loop.ep_path[e]),
+        "epsilon": float(epsilon[e]),
+        "mean_loss": float(loop.ep_loss[e] / n) if n else math.nan,
+        "mean_q": float(loop.ep_q[e] / loop.ep_steps[e]),
+        "wall_time": wall,
+    }
+
+
+def summarise(episodes: pd.DataFrame, loop: _Loop, learner: Learner, E: int) -> dict:
+    last = episodes[episodes["episode"] >= episodes["episode"].max() - 9]
+    return {
+        "n_seeds": E,
+        "episodes": int(episodes["episode"].max()) + 1 if len(episodes) else 0,
+        "wall_time_s": loop.elapsed,
+        "wall_time_per_training_s": loop.elapsed / E,
+        "lockstep_steps": loop.global_step,
+        "env_steps": int(episodes["steps"].sum()),
+        "gradient_steps": int(learner.grad_steps.sum()),
+        "last10_return_mean": float(last["return"].mean()),
+        "last10_steps_mean": float(last["steps"].mean()),
+        "last10_reward_per_step_mean": float((last["return"] / last["steps"]).mean()),
+        "last10_success_rate": float(last["success"].mean()),
+        "last10_collision_rate": float(last["collision"].mean()),
+    }

@@ -1,0 +1,268 @@
+"""Replay for a batch of seeds: an episode stager that turns raw steps into stored transitions, per-seed
+FIFO rings [E, capacity, ...], and the three ways of choosing a batch.
+
+What is stored is already the learning target's ingredients: (s, a, R, s_boot, discount), where
+`discount = γ^m · (1 − terminated)` so that the target is simply y = R + discount · Q̂(s_boot, a'). R and m
+come from `stored_returns`, the one place where n-step returns and the paper's reward redistribution are
+computed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from scipy.signal import lfilter
+
+FIELDS = ("obs", "action", "reward", "next_obs", "discount", "obstacle")
+
+
+def reward_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """r'_t = r_t + Σ_{k=1}^{T-1-t} γ^k r_{t+k} over one episode (paper Formulas 7 and 8)."""
+    return lfilter([1.0], [1.0, -gamma], rewards[::-1])[::-1]
+
+
+def stored_returns(rewards, lengths, terminated_at_end, e_idx, t_idx, n_step, gamma):
+    """n-step returns of transitions (e_idx[i], t_idx[i]) of the episodes staged in `rewards` [E, T].
+
+    The sum stops at the episode's last staged step (lengths[e] steps are staged): a transition whose window
+    reaches the end of an episode gets a shorter return m < n. Returns (R, m, ends_in_termination), with
+    ends_in_termination true when the window reaches the last step of an episode that terminated — then no
+    bootstrap. A truncated episode bootstraps from its last observation.
+    """
+    k = np.arange(n_step)
+    idx = t_idx[:, None] + k[None, :]
+    inside = idx < lengths[e_idx][:, None]
+    r = rewards[e_idx[:, None], np.minimum(idx, rewards.shape[1] - 1)]
+    R = np.where(inside, r * gamma ** k[None, :], 0.0).sum(axis=1)
+    m = inside.sum(axis=1)
+    reaches_end = t_idx + m == lengths[e_idx]
+    return R, m, reaches_end & terminated_at_end[e_idx]
+
+
+class EpisodeStager:
+    """Holds each seed's current episode (numpy, [E, T, ...]) until its transitions may be stored.
+
+    Without redistribution a transition is released as soon as its n-step window is complete (every step,
+    after the first n-1); with it, the whole episode is released when it ends, since r' needs the future.
+    """
+
+    def __init__(
+        self, n_envs: int, max_steps: int, obs_dim: int, n_step: int, gamma: float, redistribution: str
+    ):
+        self.n_step, self.gamma, self.redistribution = n_step, gamma, redistribution
+        E, T = n_envs, max_steps
+        self.obs = np.zeros((E, T, obs_dim), np.float32)
+        self.next_obs = np.zeros((E, T, obs_dim), np.float32)
+        self.action = np.zeros((E, T), np.int64)
+        self.reward = np.zeros((E, T), np.float64)
+        self.obstacle = np.zeros((E, T), bool)
+        self.terminated = np.zeros(E, bool)  # the episode's last step terminated
+        self.length = np.zeros(E, np.int64)
+        self.released = np.zeros(E, np.int64)
+
+    def push(self, mask, obs, action, reward, next_obs, terminated, obstacle) -> None:
+        e = np.flatnonzero(mask)
+        t = self.length[e]
+        self.obs[e, t] = obs[e]
+        self.next_obs[e, t] = next_obs[e]
+        self.action[e, t] = action[e]
+        self.reward[e, t] = reward[e]
+        self.obstacle[e, t] = obstacle[e]
+        self.terminated[e] = terminated[e]
+        self.length[e] += 1
+
+    def release(self, ended: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Transitions ready to store, seed-major: (e_idx, fields). Ended episodes are flushed and cleared."""
+        if self.redistribution == "paper":
+            for e in np.flatnonzero(ended):
+                L = self.length[e]
+                self.reward[e, :L] = reward_to_go(self.reward[e, :L], self.gamma)
+            upto = np.where(ended, self.length, self.released)
+        else:
+            upto = np.where(ended, self.length, np.maximum(self.released, self.length - self.n_step + 1))
+        counts = upto - self.released
+        e_idx = np.repeat(np.arange(len(counts)), counts)
+        starts = np.cumsum(counts) - counts
+        t_idx = self.released[e_idx] + np.arange(len(e_idx)) - starts[e_idx]
+        R, m, no_boot = stored_returns(
+            self.reward, self.length, self.terminated & ended, e_idx, t_idx, self.n_step, self.gamma
+        )
+        last = t_idx + m - 1
+        out = {
+            "obs": self.obs[e_idx, t_idx],
+            "action": self.action[e_idx, t_idx],
+            "reward": R.astype(np.float32),
+            "next_obs": self.next_obs[e_idx, last],
+            "discount": np.where(no_boot, 0.0, self.gamma**m).astype(np.float32),
+            "obstacle": self.obstacle[e_idx, t_idx],
+        }
+        self.released = np.where(ended, 0, upto)
+        self.length[ended] = 0
+        self.terminated[ended] = False
+        return e_idx, out
+
+    def state_dict(self) -> dict:
+        return {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
+
+    def load_state_dict(self, state: dict) -> None:
+        for k, v in state.items():
+            getattr(self, k)[...] = v
+
+
+class Ring:
+    """Per-seed FIFO ring buffers [E, capacity, ...] on the learner's device."""
+
+    def __init__(self, n_envs: int, capacity: int, obs_dim: int, device="cpu"):
+        E, C = n_envs, capacity
+        self.capacity = C
+        self.data = {
+            "obs": torch.zeros(E, C, obs_dim, device=device),
+            "action": torch.zeros(E, C, dtype=torch.int64, device=device),
+            "reward": torch.zeros(E, C, device=device),
+            "next_obs": torch.zeros(E, C, obs_dim, device=device),
+            "discount": torch.zeros(E, C, device=device),
+            "obstacle": torch.zeros(E, C, dtype=torch.bool, device=device),
+        }
+        self.ptr = np.zeros(E, np.int64)
+        self.size = np.zeros(E, np.int64)
+
+    def add(self, e_idx: np.ndarray, batch: dict[str, np.ndarray]) -> None:
+        """Append transitions; e_idx must be seed-major (sorted). Of more than `capacity` new transitions for
+        one seed only the newest are kept, so no slot is written twice in one call."""
+        if len(e_idx) == 0:
+            return
+        counts = np.bincount(e_idx, minlength=len(self.ptr))
+        rank = np.arange(len(e_idx)) - (np.cumsum(counts) - counts)[e_idx]
+        keep = rank >= counts[e_idx] - self.capacity
+        e, rank = e_idx[keep], rank[keep]
+        slot = (self.ptr[e] + rank) % self.capacity
+        device = self.data["obs"].device
+        ti = (torch.from_numpy(e).to(device), torch.from_numpy(slot).to(device))
+        for name, store in self.data.items():
+            store[ti] = torch.from_numpy(np.ascontiguousarray(batch[name][keep])).to(device, store.dtype)
+        self.ptr = (self.ptr + counts) % self.capacity
+        self.size = np.minimum(self.size + counts, self.capacity)
+
+    def uniform(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        """[E, n] slots drawn uniformly with replacement from each seed's stored transitions."""
+        size = torch.from_numpy(np.maximum(self.size, 1)).to(self.data["obs"].device)
+        u = torch.rand(len(self.size), n, generator=generator, device=size.device)
+        return (u * size[:, None]).long().clamp_max(size[:, None] - 1)
+
+    def gather(self, slots: torch.Tensor) -> dict[str, torch.Tensor]:
+        rows = torch.arange(slots.shape[0], device=slots.device)[:, None]
+        return {name: store[rows, slots] for name, store in self.data.items()}
+
+    def state_dict(self) -> dict:
+        return {"data": self.data, "ptr": self.ptr, "size": self.size}
+
+    def load_state_dict(self, state: dict) -> None:
+        for k, v in state["data"].items():
+            self.data[k].copy_(v)
+        self.ptr, self.size = state["ptr"].copy(), state["size"].copy()
+
+
+def round_half_up(x: float) -> int:
+    """The paper's 'round(l·h)'; half-up, not Python's banker's rounding."""
+    return int(math.floor(x + 0.5))
+
+
+def reward_prioritized(
+    rewards: torch.Tensor, batch: int, top_h: float, generator: torch.Generator
+) -> torch.Tensor:
+    """Positions [E, batch] into a candidate set with stored rewards [E, m] (§3.2.3, step 8): the top
+    round(batch·h) by reward, then the rest of the batch uniformly without replacement from the other
+    candidates. Ties keep the candidates' draw order (stable sort)."""
+    n_top = round_half_up(batch * top_h)
+    order = torch.sort(rewards, dim=1, descending=True, stable=True).indices
+    top, rest = order[:, :n_top], order[:, n_top:]
+    keys = torch.rand(rest.shape, generator=generator, device=rest.device)
+    fill = rest.gather(1, keys.argsort(dim=1)[:, : batch - n_top])
+    return torch.cat([top, fill], dim=1)
+
+
+class Replay:
+    """The learner's view of replay: store released transitions, and sample a batch by the config's rule."""
+
+    def __init__(self, cfg, n_envs: int, obs_dim: int, device="cpu"):
+        self.cfg = cfg
+        self.classified = cfg.selection == "classified"
+        if self.classified:
+            # ECMS-DDQN: obstacle-related transitions and the rest in two pools, half the capacity each, so
+            # that every variant stores the same amount of experience (our choice).
+            half = max(cfg.buffer_size // 2, cfg.batch_size)
+            self.pools = [Ring(n_envs, half, obs_dim, device), Ring(n_envs, half, obs_dim, device)]
+            self.pool_loss = torch.ones(2, n_envs, dtype=torch.float64, device=device)
+        else:
+            self.pools = [Ring(n_envs, cfg.buffer_size, obs_dim, device)]
+
+    @property
+    def size(self) -> np.ndarray:
+        return sum(p.size for p in self.pools)
+
+    def add(self, e_idx: np.ndarray, batch: dict[str, np.ndarray]) -> None:
+        if not self.classified:
+            self.pools[0].add(e_idx, batch)
+            return
+        for pool, want in zip(self.pools, (True, False), strict=True):
+            sel = batch["obstacle"] == want
+            pool.add(e_idx[sel], {k: v[sel] for k, v in batch.items()})
+
+    def obstacle_share(self) -> torch.Tensor:
+        """ECMS rule (our reading of 'updated through the training loss'): the obstacle pool's share of a
+        batch is its running TD loss's share of both pools', clipped to [ecms_share_min, ecms_share_max]."""
+        share = self.pool_loss[0] / (self.pool_loss[0] + self.pool_loss[1]).clamp_min(1e-12)
+        return share.clamp(self.cfg.ecms_share_min, self.cfg.ecms_share_max)
+
+    def sample(self, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        cfg, B = self.cfg, self.cfg.batch_size
+        if cfg.selection == "uniform":
+            return self.pools[0].gather(self.pools[0].uniform(B, generator))
+        if cfg.selection == "reward_prioritized":
+            ring = self.pools[0]
+            cand = ring.uniform(math.ceil(B * cfg.expand_c), generator)
+            pick = reward_prioritized(ring.data["reward"].gather(1, cand), B, cfg.top_h, generator)
+            return ring.gather(cand.gather(1, pick))
+        # classified: the first n_obs rows of each seed's batch come from the obstacle pool.
+        device = self.pool_loss.device
+        obs_size = torch.from_numpy(self.pools[0].size).to(device)
+        rest_size = torch.from_numpy(self.pools[1].size).to(device)
+        n_obs = torch.round(self.obstacle_share() * B).long()
+        n_obs = torch.where(obs_size == 0, 0, torch.where(rest_size == 0, B, n_obs))
+        a = self.pools[0].gather(self.pools[0].uniform(B, generator))
+        b = self.pools[1].gather(self.pools[1].uniform(B, generator))
+        from_obs = torch.arange(B, device=device)[None, :] < n_obs[:, None]
+        out = {}
+        for k in a:
+            m = from_obs.view(from_obs.shape + (1,) * (a[k].dim() - 2))
+            out[k] = torch.where(m, a[k], b[k])
+        out["from_obstacle_pool"] = from_obs
+        return out
+
+    @torch.no_grad()
+    def observe_td(self, batch: dict[str, torch.Tensor], td2: torch.Tensor, active: torch.Tensor) -> None:
+        """Feed the per-sample squared TD errors [E, B] back into the pools' running losses (classified)."""
+        if not self.classified:
+            return
+        decay = self.cfg.ecms_loss_decay
+        for i, mask in enumerate((batch["from_obstacle_pool"], ~batch["from_obstacle_pool"])):
+            count = mask.sum(1)
+            mean = (td2 * mask).sum(1).double() / count.clamp_min(1)
+            update = active & (count > 0)
+            self.pool_loss[i] = torch.where(
+                update, decay * self.pool_loss[i] + (1 - decay) * mean, self.pool_loss[i]
+            )
+
+    def state_dict(self) -> dict:
+        state = {"pools": [p.state_dict() for p in self.pools]}
+        if self.classified:
+            state["pool_loss"] = self.pool_loss
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        for p, s in zip(self.pools, state["pools"], strict=True):
+            p.load_state_dict(s)
+        if self.classified:
+            self.pool_loss.copy_(state["pool_loss"])

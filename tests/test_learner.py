@@ -1,0 +1,187 @@
+"""The learner's pieces against closed forms, and batched-over-seeds against separate runs."""
+
+import numpy as np
+import torch
+
+from aqrr.config import PRESETS, Config
+from aqrr.learner import Learner, train
+from aqrr.nets import StackedAdam, init_params, q_values
+
+
+def constant_net(learner_params, values):
+    """Make a stacked net output the constant Q-values `values` [E, A] whatever the input."""
+    with torch.no_grad():
+        for p in learner_params:
+            p.zero_()
+        learner_params[-1][:, 0, :] = torch.as_tensor(values, dtype=torch.float32)
+
+
+def small_learner(cfg=None, seeds=(0,)):
+    cfg = cfg or Config(hidden=(4,), batch_size=2, buffer_size=8, learning_starts=1)
+    return Learner(cfg, list(seeds), obs_dim=3, n_actions=3)
+
+
+def test_initial_weights_depend_only_on_the_seed():
+    sizes = (10, 64, 64, 5)
+    alone = init_params([7], sizes)
+    batch = init_params([3, 7, 11], sizes)
+    for a, b in zip(alone, batch, strict=True):
+        assert torch.equal(a[0], b[1])
+    assert not torch.equal(batch[0][0], batch[0][1])
+
+
+def test_init_follows_torch_linear_bounds():
+    w, b = init_params([0], (100, 50))
+    assert w.abs().max() <= 0.1 and w.abs().max() > 0.09
+    assert b.abs().max() <= 0.1
+
+
+def test_averaged_target_with_known_snapshot_outputs():
+    learner = small_learner(
+        Config(hidden=(4,), avg_k=3, batch_size=2, buffer_size=8, learning_starts=1), seeds=(0, 1)
+    )
+    values = [
+        [[1.0, 2.0, 3.0], [10.0, 20.0, 30.0]],
+        [[4.0, 5.0, 6.0], [40.0, 50.0, 60.0]],
+        [[7.0, 8.0, 9.0], [70.0, 80.0, 90.0]],
+    ]  # [K, E, A]
+    with torch.no_grad():
+        for s in learner.snapshots:
+            s.zero_()
+        for k in range(3):
+            learner.snapshots[-1][:, k, 0, :] = torch.tensor(values[k])
+    x = torch.zeros(2, 2, 3)
+    a = torch.tensor([[0, 2], [1, 1]])
+    learner.snap_count[:] = torch.tensor([2, 5])  # seed 0 has 2 snapshots so far, seed 1 a full set of K = 3
+    q = learner.averaged_target(x, a)
+    assert torch.allclose(q[0], torch.tensor([(1 + 4) / 2, (3 + 6) / 2]))
+    assert torch.allclose(q[1], torch.tensor([(20 + 50 + 80) / 3] * 2))
+
+
+def test_double_q_target_takes_action_from_online_and_value_from_target():
+    learner = small_learner()
+    constant_net(learner.online, [[0.0, 0.0, 5.0]])  # online prefers action 2 ...
+    constant_net(
+        learner.snapshots, [[100.0, 50.0, -1.0]]
+    )  # ... which the target values at -1 (its own max: 100)
+    batch = {
+        "next_obs": torch.zeros(1, 2, 3),
+        "reward": torch.tensor([[1.0, 2.0]]),
+        "discount": torch.tensor([[0.5, 0.0]]),
+    }
+    y = learner.target(batch)
+    assert torch.allclose(y, torch.tensor([[1.0 + 0.5 * -1.0, 2.0]]))
+
+
+def test_target_sync_every_c_steps_fills_snapshots_in_turn():
+    cfg = Config(hidden=(4,), avg_k=2, target_sync=3, batch_size=2, buffer_size=8, learning_starts=1)
+    learner = small_learner(cfg)
+    batch = {
+        "obs": torch.randn(1, 2, 3),
+        "action": torch.tensor([[0, 1]]),
+        "reward": torch.ones(1, 2),
+        "next_obs": torch.randn(1, 2, 3),
+        "discount": torch.full((1, 2), 0.5),
+    }
+    active = torch.tensor([True])
+    initial = learner.online[0].detach().clone()
+    for step in range(1, 7):
+        learner.learn(active, batch)
+        if step == 3:
+            assert torch.equal(learner.snapshots[0][0, 1], learner.online[0][0].detach())
+            assert torch.equal(learner.snapshots[0][0, 0], initial[0])
+    assert learner.snap_count.item() == 3  # initial + syncs at steps 3 and 6
+    assert not torch.equal(learner.snapshots[0][0, 1], learner.online[0][0].detach())  # still the step-3 copy
+    assert torch.equal(
+        learner.snapshots[0][0, 0], learner.online[0][0].detach()
+    )  # step 6 overwrote the oldest
+
+
+def test_stacked_adam_matches_torch_adam_per_seed_with_masks():
+    torch.manual_seed(0)
+    E = 3
+    params = [torch.randn(E, 4, 2), torch.randn(E, 1, 2)]
+    refs = [[p[e].clone().requires_grad_() for p in params] for e in range(E)]
+    opts = [torch.optim.Adam(r, lr=0.01) for r in refs]
+    adam = StackedAdam(params, lr=0.01)
+    masks = [
+        [1, 1, 0],
+        [1, 0, 0],
+        [1, 1, 1],
+        [0, 1, 1],
+        [1, 1, 1],
+    ]  # seeds start and pause at different times
+    for mask in masks:
+        grads = [torch.randn_like(p) for p in params]
+        adam.step(grads, torch.tensor(mask, dtype=torch.bool))
+        for e in range(E):
+            if mask[e]:
+                for r, g in zip(refs[e], grads, strict=True):
+                    r.grad = g[e].clone()
+                opts[e].step()
+    for e in range(E):
+        for p, r in zip(params, refs[e], strict=True):
+            assert torch.allclose(p[e], r.detach(), atol=1e-6)
+
+
+def test_batched_learning_equals_separate_learners():
+    cfg = Config(hidden=(8, 8), avg_k=2, target_sync=2, batch_size=4, buffer_size=16, learning_starts=1)
+    seeds = [3, 4, 5]
+    together = Learner(cfg, seeds, obs_dim=3, n_actions=2)
+    alone = [Learner(cfg, [s], obs_dim=3, n_actions=2) for s in seeds]
+    g = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        batch = {
+            "obs": torch.randn(3, 4, 3, generator=g),
+            "action": torch.randint(0, 2, (3, 4), generator=g),
+            "reward": torch.randn(3, 4, generator=g),
+            "next_obs": torch.randn(3, 4, 3, generator=g),
+            "discount": torch.rand(3, 4, generator=g),
+        }
+        loss = together.learn(torch.ones(3, dtype=torch.bool), batch)
+        for e, single in enumerate(alone):
+            one = {k: v[e : e + 1] for k, v in batch.items()}
+            single_loss = single.learn(torch.ones(1, dtype=torch.bool), one)
+            assert torch.allclose(loss[e], single_loss[0], atol=1e-6)
+    for e, single in enumerate(alone):
+        for p, q in zip(together.online, single.online, strict=True):
+            assert torch.allclose(p[e], q[0], atol=1e-6)
+
+
+def test_masked_seed_stays_frozen():
+    cfg = Config(hidden=(4,), batch_size=2, buffer_size=8, learning_starts=1)
+    learner = Learner(cfg, [0, 1], obs_dim=3, n_actions=3)
+    before = [p.detach().clone() for p in learner.online]
+    batch = {
+        "obs": torch.randn(2, 2, 3),
+        "action": torch.zeros(2, 2, dtype=torch.long),
+        "reward": torch.ones(2, 2),
+        "next_obs": torch.randn(2, 2, 3),
+        "discount": torch.ones(2, 2),
+    }
+    learner.learn(torch.tensor([True, False]), batch)
+    assert not torch.equal(learner.online[0][0], before[0][0])
+    for p, b in zip(learner.online, before, strict=True):
+        assert torch.equal(p[1], b[1])
+    assert learner.grad_steps.tolist() == [1, 0]
+
+
+def test_q_values_shapes():
+    params = init_params([0, 1], (3, 5, 2))
+    assert q_values(params, torch.zeros(2, 7, 3)).shape == (2, 7, 2)
+
+
+def _episodes(result):
+    return result.episodes.drop(columns=["wall_time"])
+
+
+def test_same_seeds_identical_different_seeds_differ_cartpole():
+    cfg = PRESETS["aqrr"].replace(episodes=6, learning_starts=50, max_episode_steps=200)
+    a = train(cfg, [0, 1], env_id="CartPole-v1", progress=False)
+    b = train(cfg, [0, 1], env_id="CartPole-v1", progress=False)
+    c = train(cfg, [2, 3], env_id="CartPole-v1", progress=False)
+    assert _episodes(a).equals(_episodes(b))
+    for p, q in zip(a.weights, b.weights, strict=True):
+        assert torch.equal(p, q)
+    assert not np.array_equal(a.episodes["return"].to_numpy(), c.episodes["return"].to_numpy())
+    assert not torch.equal(a.weights[0], c.weights[0])

@@ -1,0 +1,214 @@
+"""Closed-form tests of what replay stores and how batches are chosen."""
+
+import numpy as np
+import pytest
+import torch
+
+from aqrr.config import Config
+from aqrr.replay import EpisodeStager, Replay, Ring, reward_prioritized, reward_to_go
+
+
+def run_episode(stager, length, end, rewards=None, E=1):
+    """Push one episode of `length` steps with obs = step index and reward 1 (or `rewards`); the last step
+    terminates (end='terminated') or is truncated (end='truncated'). Returns everything released."""
+    released = []
+    for t in range(length):
+        last = t == length - 1
+        obs = np.full((E, 1), t, np.float32)
+        nxt = np.full((E, 1), t + 1, np.float32)
+        r = np.full(E, 1.0 if rewards is None else rewards[t])
+        term = np.full(E, last and end == "terminated")
+        ended = np.full(E, last)
+        stager.push(np.ones(E, bool), obs, np.zeros(E, np.int64), r, nxt, term, np.zeros(E, bool))
+        released.append(stager.release(ended))
+    e_idx = np.concatenate([e for e, _ in released])
+    batch = {k: np.concatenate([b[k] for _, b in released]) for k in released[0][1]}
+    return e_idx, batch
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+@pytest.mark.parametrize("length", [1, 2, 4, 7])
+@pytest.mark.parametrize("end", ["terminated", "truncated"])
+def test_n_step_returns_by_formula(n, length, end):
+    gamma = 0.5
+    stager = EpisodeStager(1, 10, 1, n, gamma, "off")
+    _, b = run_episode(stager, length, end)
+    order = np.argsort(b["obs"][:, 0])
+    assert np.array_equal(b["obs"][order, 0], np.arange(length))  # every step stored exactly once
+    for i, t in enumerate(order):
+        m = min(n, length - t)  # the window stops at the episode's end
+        assert b["reward"][t] == pytest.approx(sum(gamma**k for k in range(m)))
+        assert b["next_obs"][t, 0] == t + m
+        reaches_end = t + m == length
+        expected_discount = 0.0 if (reaches_end and end == "terminated") else gamma**m
+        assert b["discount"][t] == pytest.approx(expected_discount)
+        del i
+
+
+def test_without_redistribution_transitions_enter_after_n_minus_1_steps():
+    stager = EpisodeStager(1, 10, 1, 3, 0.9, "off")
+    counts = []
+    for t in range(5):
+        stager.push(
+            np.ones(1, bool),
+            np.zeros((1, 1)),
+            np.zeros(1, np.int64),
+            np.ones(1),
+            np.zeros((1, 1)),
+            np.zeros(1, bool),
+            np.zeros(1, bool),
+        )
+        e, _ = stager.release(np.array([t == 4]))
+        counts.append(len(e))
+    assert counts == [0, 0, 1, 1, 3]
+
+
+def test_redistribution_of_a_four_step_episode_by_hand():
+    gamma = 0.5
+    rewards = [1.0, 2.0, 3.0, 4.0]
+    # r'_3 = 4, r'_2 = 3 + 0.5*4 = 5, r'_1 = 2 + 0.5*5 = 4.5, r'_0 = 1 + 0.5*4.5 = 3.25
+    expected = [3.25, 4.5, 5.0, 4.0]
+    assert np.allclose(reward_to_go(np.array(rewards), gamma), expected)
+    stager = EpisodeStager(1, 10, 1, 1, gamma, "paper")
+    released = []
+    for t, r in enumerate(rewards):
+        stager.push(
+            np.ones(1, bool),
+            np.full((1, 1), t),
+            np.zeros(1, np.int64),
+            np.array([r]),
+            np.full((1, 1), t + 1),
+            np.array([t == 3]),
+            np.zeros(1, bool),
+        )
+        released.append(
+            len(stager.release(np.array([t == 3]))[0]) if t < 3 else stager.release(np.array([True]))
+        )
+    assert released[:3] == [0, 0, 0]  # nothing enters before the episode ends
+    _, b = released[3]
+    assert np.allclose(b["reward"], expected)
+    # Formula 9 literally: y = r' + γ Q̂(s') — the bootstrap stays on (except at the terminal step).
+    assert np.allclose(b["discount"], [gamma, gamma, gamma, 0.0])
+
+
+def test_stager_keeps_seeds_apart():
+    stager = EpisodeStager(2, 10, 1, 2, 1.0, "off")
+    for t in range(3):
+        mask = np.array([True, t < 2])  # seed 1 pushes only twice, then its episode ends
+        stager.push(
+            mask,
+            np.full((2, 1), t),
+            np.zeros(2, np.int64),
+            np.array([1.0, 10.0]),
+            np.full((2, 1), t + 1),
+            np.array([False, t == 1]),
+            np.zeros(2, bool),
+        )
+        e, b = stager.release(np.array([False, t == 1]))
+        if t == 1:
+            assert list(e) == [0, 1, 1] and list(b["reward"]) == [2.0, 20.0, 10.0]
+            assert list(b["discount"]) == [1.0, 0.0, 0.0]
+
+
+def test_ring_wraps_around_fifo():
+    ring = Ring(2, capacity=5, obs_dim=1)
+
+    def batch(values):
+        v = np.asarray(values, np.float32)
+        return {
+            "obs": v[:, None],
+            "action": np.zeros(len(v), np.int64),
+            "reward": v,
+            "next_obs": v[:, None],
+            "discount": v,
+            "obstacle": np.zeros(len(v), bool),
+        }
+
+    ring.add(np.array([0, 0, 0, 0, 1]), batch([0, 1, 2, 3, 100]))
+    ring.add(np.array([0, 0, 0]), batch([4, 5, 6]))
+    assert ring.size.tolist() == [5, 1]
+    assert ring.ptr.tolist() == [2, 1]
+    assert sorted(ring.data["reward"][0].tolist()) == [2, 3, 4, 5, 6]  # 0 and 1 were overwritten first
+    assert ring.data["reward"][0].tolist() == [5, 6, 2, 3, 4]
+    ring.add(np.zeros(12, np.int64), batch(np.arange(10, 22)))  # more than the capacity in one call
+    assert sorted(ring.data["reward"][0].tolist()) == [17, 18, 19, 20, 21]
+    assert ring.data["reward"][1, 0] == 100
+
+
+def test_uniform_samples_only_stored_slots():
+    ring = Ring(3, capacity=100, obs_dim=1)
+    ring.size[:] = [1, 7, 100]
+    slots = ring.uniform(5000, torch.Generator().manual_seed(0))
+    for e, size in enumerate([1, 7, 100]):
+        assert slots[e].min() >= 0 and slots[e].max() == size - 1
+    assert len(torch.unique(slots[1])) == 7
+
+
+def test_reward_prioritized_top_k_and_fill():
+    g = torch.Generator().manual_seed(0)
+    rewards = torch.tensor([[5.0, 1.0, 9.0, 3.0, 7.0, 2.0], [0.0, 0.0, 1.0, 0.0, 0.0, 2.0]])
+    pick = reward_prioritized(rewards, batch=4, top_h=0.5, generator=g)
+    assert pick.shape == (2, 4)
+    assert pick[0, :2].tolist() == [2, 4]  # the two highest rewards, in order
+    assert pick[1, :2].tolist() == [5, 2]
+    for row in range(2):
+        assert len(set(pick[row].tolist())) == 4  # the fill is without replacement, disjoint from the top
+    assert set(pick[0, 2:].tolist()) <= {0, 1, 3, 5}
+
+
+def test_reward_prioritized_proportions_and_determinism():
+    rewards = torch.arange(12.0).repeat(2000, 1)  # m = 12 candidates, batch 8, h = 0.5: top 4, fill 4 of 8
+    pick = reward_prioritized(rewards, batch=8, top_h=0.5, generator=torch.Generator().manual_seed(1))
+    assert (pick[:, :4] == torch.tensor([11, 10, 9, 8])).all()
+    counts = torch.bincount(pick[:, 4:].flatten(), minlength=12).float() / 2000
+    assert torch.allclose(counts[:8], torch.full((8,), 0.5), atol=0.04)  # each rest candidate: 4/8
+    assert (counts[8:] == 0).all()
+    again = reward_prioritized(rewards, batch=8, top_h=0.5, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(pick, again)
+
+
+@pytest.mark.parametrize("h,expected_top", [(0.0, 0), (1.0, 8), (0.25, 2), (0.3125, 3)])  # 8*0.3125 = 2.5
+def test_reward_prioritized_extremes_and_half_up(h, expected_top):
+    rewards = torch.arange(12.0)[None]
+    pick = reward_prioritized(rewards, batch=8, top_h=h, generator=torch.Generator().manual_seed(0))
+    assert pick[0, :expected_top].tolist() == list(range(11, 11 - expected_top, -1))
+
+
+def _batch(obstacle, reward):
+    n = len(reward)
+    return {
+        "obs": np.zeros((n, 1), np.float32),
+        "action": np.zeros(n, np.int64),
+        "reward": np.asarray(reward, np.float32),
+        "next_obs": np.zeros((n, 1), np.float32),
+        "discount": np.ones(n, np.float32),
+        "obstacle": np.asarray(obstacle),
+    }
+
+
+def test_classified_routing_and_share():
+    cfg = Config(selection="classified", batch_size=10, buffer_size=40, learning_starts=1)
+    replay = Replay(cfg, n_envs=2, obs_dim=1)
+    # Seed 0: 3 obstacle transitions (reward -1) and 5 others (reward +1); seed 1: others only.
+    e = np.array([0] * 8 + [1] * 4)
+    obstacle = [True, False, True, False, False, True, False, False] + [False] * 4
+    reward = [-1.0 if o else 1.0 for o in obstacle]
+    replay.add(e, _batch(obstacle, reward))
+    assert replay.pools[0].size.tolist() == [3, 0] and replay.pools[1].size.tolist() == [5, 4]
+    assert (replay.pools[0].data["reward"][0, :3] == -1).all()
+    assert replay.size.tolist() == [8, 4]
+    replay.pool_loss[:] = torch.tensor([[3.0, 3.0], [1.0, 1.0]], dtype=torch.float64)  # share 0.75
+    assert torch.allclose(replay.obstacle_share(), torch.tensor([0.75, 0.75], dtype=torch.float64))
+    b = replay.sample(torch.Generator().manual_seed(0))
+    assert (b["reward"][0] == -1).sum() == 8  # round(0.75 * 10) rows from the obstacle pool
+    assert (b["reward"][1] == 1).all()  # an empty obstacle pool gives the whole batch to the other
+    replay.pool_loss[:] = torch.tensor([[100.0, 100.0], [1.0, 1.0]], dtype=torch.float64)
+    assert replay.obstacle_share()[0] == pytest.approx(0.9)  # clipped
+
+
+def test_classified_running_loss_follows_td_errors():
+    cfg = Config(selection="classified", batch_size=4, buffer_size=40, learning_starts=1, ecms_loss_decay=0.5)
+    replay = Replay(cfg, n_envs=1, obs_dim=1)
+    batch = {"from_obstacle_pool": torch.tensor([[True, True, False, False]])}
+    replay.observe_td(batch, torch.tensor([[4.0, 2.0, 1.0, 1.0]]), torch.tensor([True]))
+    assert replay.pool_loss[:, 0].tolist() == [0.5 * 1 + 0.5 * 3.0, 0.5 * 1 + 0.5 * 1.0]
