@@ -10,6 +10,13 @@ from pathlib import Path
 from aqrr.config import PRESETS, ConfigError, preset
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad input gets one line (what is wrong, what is allowed) and exit code 2, not a usage block."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _positive(text: str) -> int:
     try:
         value = int(text)
@@ -54,7 +61,7 @@ def _parse_overrides(cfg, pairs):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="aqrr",
         description="AQRR-DDQN reproduction: train the DDQN family as a batch of seeds, evaluate greedily, "
         "benchmark. Variants: " + ", ".join(PRESETS) + ".",

@@ -10,6 +10,8 @@ import json
 import math
 from dataclasses import dataclass, fields
 
+import numpy as np
+
 REDISTRIBUTION_MODES = ("off", "paper")
 SELECTION_MODES = ("uniform", "reward_prioritized", "classified")
 
@@ -136,6 +138,10 @@ class Config:
             0.0 <= self.eps_end <= self.eps_start <= 1.0,
             "epsilon must satisfy 0 <= eps_end <= eps_start <= 1",
         )
+        need(
+            self.eps_end > 0 or self.eps_start == 0,
+            "eps_end must be > 0 for the exponential decay (or set eps_start = eps_end = 0 for greedy)",
+        )
         need(self.eps_decay_episodes > 0, f"eps_decay_episodes must be > 0, got {self.eps_decay_episodes}")
         need(self.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
 
@@ -145,16 +151,13 @@ class Config:
             raise ConfigError(f"unknown config field(s): {', '.join(sorted(unknown))}")
         return dataclasses.replace(self, **overrides)
 
-    def epsilon(self, episode):
-        """ε for a (numpy array of) episode index(es), per-episode exponential decay."""
-        import numpy as np
-
-        decay = (self.eps_end / self.eps_start) ** (
-            np.asarray(episode, dtype=np.float64) / self.eps_decay_episodes
-        )
-        return (
-            np.maximum(self.eps_end, self.eps_start * decay) if self.eps_start > 0 else np.zeros_like(decay)
-        )
+    def epsilon(self, episode) -> np.ndarray:
+        """ε for a (numpy array of) episode index(es): per-episode exponential decay to the floor."""
+        episode = np.asarray(episode, dtype=np.float64)
+        if self.eps_end == self.eps_start:
+            return np.full_like(episode, self.eps_start)
+        decay = (self.eps_end / self.eps_start) ** (episode / self.eps_decay_episodes)
+        return np.maximum(self.eps_end, self.eps_start * decay)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

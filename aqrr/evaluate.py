@@ -115,3 +115,24 @@ def evaluate(
     ratio = table["path_length"] / table["shortest_path"]
     table["optimality_ratio"] = np.where(table["success"], ratio, math.nan)
     return EvalResult(table, paths)
+
+
+def save_eval(table: pd.DataFrame, paths, run_dir: str | Path) -> None:
+    """Write a greedy evaluation beside a run: eval.parquet and eval_paths.npz (rows aligned)."""
+    run_dir = Path(run_dir)
+    if len(table) != len(paths):
+        raise ValueError(f"{len(table)} evaluation rows but {len(paths)} paths")
+    table.reset_index(drop=True).to_parquet(run_dir / "eval.parquet")
+    paths = [np.asarray(p, dtype=np.float32).reshape(-1, 2) for p in paths]
+    # One flat array plus offsets: loads in one read, whatever the number of paths.
+    offsets = np.cumsum([0] + [len(p) for p in paths])
+    flat = np.concatenate(paths) if paths else np.zeros((0, 2), np.float32)
+    np.savez_compressed(run_dir / "eval_paths.npz", positions=flat, offsets=offsets)
+
+
+def load_eval(run_dir: str | Path) -> tuple[pd.DataFrame, list[np.ndarray]]:
+    run_dir = Path(run_dir)
+    table = pd.read_parquet(run_dir / "eval.parquet")
+    with np.load(run_dir / "eval_paths.npz") as z:
+        flat, off = z["positions"], z["offsets"]
+    return table, [flat[a:b] for a, b in zip(off[:-1], off[1:], strict=True)]

@@ -21,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 import torch
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from aqrr.config import Config, ConfigError
 from aqrr.nets import StackedAdam, flatten, init_params, q_values, unflatten
@@ -96,45 +96,59 @@ class Learner:
         return action.cpu().numpy(), q.max(1).values.cpu().numpy()
 
     # --- the target ----------------------------------------------------------------------------------
+    # `rows` selects the seeds taking part (a long tensor of seed indices, or None for all): seeds that do not
+    # learn this step are left out of the matmuls altogether rather than masked, which matters once many
+    # seeds have finished and a few slow ones are still running.
     @torch.no_grad()
-    def averaged_target(self, next_obs: torch.Tensor, next_action: torch.Tensor) -> torch.Tensor:
+    def averaged_target(self, next_obs: torch.Tensor, next_action: torch.Tensor, rows=None) -> torch.Tensor:
         """Q̂(s', a') averaged over each seed's valid snapshots (Formula 5); K = 1 is the plain target net."""
         E, B, D = next_obs.shape
         K = self.cfg.avg_k
-        params = unflatten(self.snap_flat.view(E * K, -1), self.sizes)
+        snaps = self.snap_flat if rows is None else self.snap_flat[rows]
+        count = self.snap_count if rows is None else self.snap_count[rows]
         x = next_obs[:, None].expand(E, K, B, D).reshape(E * K, B, D)
-        q = q_values(params, x).view(E, K, B, -1)
+        q = q_values(unflatten(snaps.view(E * K, -1), self.sizes), x).view(E, K, B, -1)
         q = q.gather(3, next_action[:, None, :, None].expand(E, K, B, 1))[..., 0]
-        n_valid = self.snap_count.clamp_max(K)
+        n_valid = count.clamp_max(K)
         weight = (torch.arange(K, device=self.device)[None, :] < n_valid[:, None]) / n_valid[:, None]
         return (q * weight[:, :, None]).sum(1)
 
     @torch.no_grad()
-    def target(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def target(self, batch: dict[str, torch.Tensor], rows=None) -> torch.Tensor:
         """Double-Q: y = R + discount · Q̂(s', argmax_a Q_online(s', a)), discount = γ^m (1 − terminated)."""
-        next_action = q_values(self.online, batch["next_obs"]).argmax(-1)
-        return batch["reward"] + batch["discount"] * self.averaged_target(batch["next_obs"], next_action)
+        online = unflatten(self.flat if rows is None else self.flat[rows], self.sizes)
+        next_action = q_values(online, batch["next_obs"]).argmax(-1)
+        return batch["reward"] + batch["discount"] * self.averaged_target(
+            batch["next_obs"], next_action, rows
+        )
 
     # --- learning ------------------------------------------------------------------------------------
-    def gradients(self, batch: dict[str, torch.Tensor], active: torch.Tensor):
-        """Per-seed MSE [E], squared TD errors [E, B] and the gradients of Σ_e active_e · MSE_e."""
-        q = q_values(self.online, batch["obs"]).gather(2, batch["action"][..., None])[..., 0]
-        td2 = (q - self.target(batch)) ** 2
-        per_seed = td2.mean(1)
-        grads = torch.autograd.grad((per_seed * active).sum(), [self.flat])
-        return per_seed.detach(), td2.detach(), grads
-
     def learn(self, active: torch.Tensor, batch: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
-        """One gradient step for the seeds in `active` [E] bool; returns their losses [E]."""
-        batch = self.replay.sample(self.generator) if batch is None else batch
-        loss, td2, grads = self.gradients(batch, active.float())
-        if not bool(torch.isfinite(loss[active]).all()):
-            bad = torch.nonzero(active & ~torch.isfinite(loss)).flatten().tolist()
+        """One gradient step for the seeds in `active` [E] bool; returns their losses [E] (0 elsewhere).
+
+        The loss is Σ_e MSE_e over the active seeds, so each seed's gradient is its own batch-mean MSE's.
+        `batch` ([E, B, ...], for tests) replaces sampling from replay.
+        """
+        rows = None if bool(active.all()) else torch.nonzero(active).flatten()
+        if batch is None:
+            batch = self.replay.sample(self.generator, rows)
+        elif rows is not None:
+            batch = {k: v[rows] for k, v in batch.items()}
+        online = unflatten(self.flat if rows is None else self.flat[rows], self.sizes)
+        q = q_values(online, batch["obs"]).gather(2, batch["action"][..., None])[..., 0]
+        td2 = (q - self.target(batch, rows)) ** 2
+        per_seed = td2.mean(1)
+        if not bool(torch.isfinite(per_seed).all()):
+            bad = torch.nonzero(~torch.isfinite(per_seed)).flatten()
+            bad = (bad if rows is None else rows[bad]).tolist()
             raise TrainingDiverged(f"loss is NaN or inf for seed index(es) {bad}")
-        self.opt.step(grads, active)
+        (grad,) = torch.autograd.grad(per_seed.sum(), [self.flat])
+        self.opt.step([grad], active)
         self.grad_steps += active.long()
         self._sync(active & (self.grad_steps % self.cfg.target_sync == 0))
-        self.replay.observe_td(batch, td2, active)
+        self.replay.observe_td(batch, td2.detach(), rows)
+        loss = torch.zeros(len(active), device=self.device)
+        loss[active] = per_seed.detach()
         return loss
 
     @torch.no_grad()

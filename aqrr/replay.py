@@ -145,15 +145,17 @@ class Ring:
         self.ptr = (self.ptr + counts) % self.capacity
         self.size = np.minimum(self.size + counts, self.capacity)
 
-    def uniform(self, n: int, generator: torch.Generator) -> torch.Tensor:
-        """[E, n] slots drawn uniformly with replacement from each seed's stored transitions."""
+    def uniform(self, n: int, generator: torch.Generator, rows=None) -> torch.Tensor:
+        """[E', n] slots drawn uniformly with replacement from the stored transitions of each seed in `rows`
+        (a long tensor of seed indices; None = all seeds)."""
         size = torch.from_numpy(np.maximum(self.size, 1)).to(self.data["obs"].device)
-        u = torch.rand(len(self.size), n, generator=generator, device=size.device)
+        size = size if rows is None else size[rows]
+        u = torch.rand(len(size), n, generator=generator, device=size.device)
         return (u * size[:, None]).long().clamp_max(size[:, None] - 1)
 
-    def gather(self, slots: torch.Tensor) -> dict[str, torch.Tensor]:
-        rows = torch.arange(slots.shape[0], device=slots.device)[:, None]
-        return {name: store[rows, slots] for name, store in self.data.items()}
+    def gather(self, slots: torch.Tensor, rows=None) -> dict[str, torch.Tensor]:
+        seeds = torch.arange(slots.shape[0], device=slots.device) if rows is None else rows
+        return {name: store[seeds[:, None], slots] for name, store in self.data.items()}
 
     def state_dict(self) -> dict:
         return {"data": self.data, "ptr": self.ptr, "size": self.size}
@@ -216,23 +218,26 @@ class Replay:
         share = self.pool_loss[0] / (self.pool_loss[0] + self.pool_loss[1]).clamp_min(1e-12)
         return share.clamp(self.cfg.ecms_share_min, self.cfg.ecms_share_max)
 
-    def sample(self, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    def sample(self, generator: torch.Generator, rows=None) -> dict[str, torch.Tensor]:
+        """A batch [E', B, ...] for the seeds in `rows` (None = all), by the config's selection rule."""
         cfg, B = self.cfg, self.cfg.batch_size
         if cfg.selection == "uniform":
-            return self.pools[0].gather(self.pools[0].uniform(B, generator))
+            return self.pools[0].gather(self.pools[0].uniform(B, generator, rows), rows)
         if cfg.selection == "reward_prioritized":
             ring = self.pools[0]
-            cand = ring.uniform(math.ceil(B * cfg.expand_c), generator)
-            pick = reward_prioritized(ring.data["reward"].gather(1, cand), B, cfg.top_h, generator)
-            return ring.gather(cand.gather(1, pick))
+            cand = ring.uniform(math.ceil(B * cfg.expand_c), generator, rows)
+            stored = ring.data["reward"] if rows is None else ring.data["reward"][rows]
+            pick = reward_prioritized(stored.gather(1, cand), B, cfg.top_h, generator)
+            return ring.gather(cand.gather(1, pick), rows)
         # classified: the first n_obs rows of each seed's batch come from the obstacle pool.
         device = self.pool_loss.device
-        obs_size = torch.from_numpy(self.pools[0].size).to(device)
-        rest_size = torch.from_numpy(self.pools[1].size).to(device)
-        n_obs = torch.round(self.obstacle_share() * B).long()
+        pick_rows = slice(None) if rows is None else rows
+        obs_size = torch.from_numpy(self.pools[0].size).to(device)[pick_rows]
+        rest_size = torch.from_numpy(self.pools[1].size).to(device)[pick_rows]
+        n_obs = torch.round(self.obstacle_share()[pick_rows] * B).long()
         n_obs = torch.where(obs_size == 0, 0, torch.where(rest_size == 0, B, n_obs))
-        a = self.pools[0].gather(self.pools[0].uniform(B, generator))
-        b = self.pools[1].gather(self.pools[1].uniform(B, generator))
+        a = self.pools[0].gather(self.pools[0].uniform(B, generator, rows), rows)
+        b = self.pools[1].gather(self.pools[1].uniform(B, generator, rows), rows)
         from_obs = torch.arange(B, device=device)[None, :] < n_obs[:, None]
         out = {}
         for k in a:
@@ -242,18 +247,18 @@ class Replay:
         return out
 
     @torch.no_grad()
-    def observe_td(self, batch: dict[str, torch.Tensor], td2: torch.Tensor, active: torch.Tensor) -> None:
-        """Feed the per-sample squared TD errors [E, B] back into the pools' running losses (classified)."""
+    def observe_td(self, batch: dict[str, torch.Tensor], td2: torch.Tensor, rows=None) -> None:
+        """Feed the squared TD errors [E', B] of the seeds in `rows` (None = all) back into the pools'
+        running losses (classified only)."""
         if not self.classified:
             return
         decay = self.cfg.ecms_loss_decay
+        pick_rows = slice(None) if rows is None else rows
         for i, mask in enumerate((batch["from_obstacle_pool"], ~batch["from_obstacle_pool"])):
             count = mask.sum(1)
             mean = (td2 * mask).sum(1).double() / count.clamp_min(1)
-            update = active & (count > 0)
-            self.pool_loss[i] = torch.where(
-                update, decay * self.pool_loss[i] + (1 - decay) * mean, self.pool_loss[i]
-            )
+            old = self.pool_loss[i, pick_rows]
+            self.pool_loss[i, pick_rows] = torch.where(count > 0, decay * old + (1 - decay) * mean, old)
 
     def state_dict(self) -> dict:
         state = {"pools": [p.state_dict() for p in self.pools]}

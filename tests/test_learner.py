@@ -1,6 +1,9 @@
 """The learner's pieces against closed forms, and batched-over-seeds against separate runs."""
 
+import copy
+
 import numpy as np
+import pytest
 import torch
 
 from aqrr.config import PRESETS, Config
@@ -124,13 +127,24 @@ def test_stacked_adam_matches_torch_adam_per_seed_with_masks():
             assert torch.allclose(p[e], r.detach(), atol=1e-6)
 
 
-def test_batched_learning_equals_separate_learners():
-    cfg = Config(hidden=(8, 8), avg_k=2, target_sync=2, batch_size=4, buffer_size=16, learning_starts=1)
+@pytest.mark.parametrize("selection", ["uniform", "reward_prioritized"])
+def test_batched_learning_equals_separate_learners(selection):
+    """E seeds in one learner, some sitting steps out, against E lone learners fed the same batches."""
+    cfg = Config(
+        hidden=(8, 8),
+        avg_k=2,
+        target_sync=2,
+        batch_size=4,
+        buffer_size=16,
+        learning_starts=1,
+        selection=selection,
+    )
     seeds = [3, 4, 5]
     together = Learner(cfg, seeds, obs_dim=3, n_actions=2)
     alone = [Learner(cfg, [s], obs_dim=3, n_actions=2) for s in seeds]
     g = torch.Generator().manual_seed(0)
-    for _ in range(5):
+    masks = [[1, 1, 1], [1, 0, 1], [0, 1, 0], [1, 1, 1], [0, 0, 1], [1, 1, 1]]
+    for mask in masks:
         batch = {
             "obs": torch.randn(3, 4, 3, generator=g),
             "action": torch.randint(0, 2, (3, 4), generator=g),
@@ -138,14 +152,19 @@ def test_batched_learning_equals_separate_learners():
             "next_obs": torch.randn(3, 4, 3, generator=g),
             "discount": torch.rand(3, 4, generator=g),
         }
-        loss = together.learn(torch.ones(3, dtype=torch.bool), batch)
+        active = torch.tensor(mask, dtype=torch.bool)
+        loss = together.learn(active, batch)
         for e, single in enumerate(alone):
-            one = {k: v[e : e + 1] for k, v in batch.items()}
-            single_loss = single.learn(torch.ones(1, dtype=torch.bool), one)
-            assert torch.allclose(loss[e], single_loss[0], atol=1e-6)
+            if mask[e]:
+                one = {k: v[e : e + 1] for k, v in batch.items()}
+                single_loss = single.learn(torch.ones(1, dtype=torch.bool), one)
+                assert torch.allclose(loss[e], single_loss[0], atol=1e-6)
+            else:
+                assert loss[e] == 0
     for e, single in enumerate(alone):
-        for p, q in zip(together.online, single.online, strict=True):
-            assert torch.allclose(p[e], q[0], atol=1e-6)
+        assert together.grad_steps[e] == single.grad_steps[0] == sum(m[e] for m in masks)
+        assert torch.allclose(together.flat[e], single.flat[0], atol=1e-6)
+        assert torch.allclose(together.snap_flat[e], single.snap_flat[0], atol=1e-6)
 
 
 def test_masked_seed_stays_frozen():
@@ -185,3 +204,38 @@ def test_same_seeds_identical_different_seeds_differ_cartpole():
         assert torch.equal(p, q)
     assert not np.array_equal(a.episodes["return"].to_numpy(), c.episodes["return"].to_numpy())
     assert not torch.equal(a.weights[0], c.weights[0])
+
+
+def test_one_update_matches_a_plain_torch_double_dqn():
+    """Our stacked learner against a textbook nn.Sequential + torch.optim.Adam Double DQN on one batch."""
+    cfg = Config(hidden=(16, 16), batch_size=8, buffer_size=16, learning_starts=1, gamma=0.9, target_sync=1000)
+    ours = Learner(cfg, [7], obs_dim=4, n_actions=3)
+    net = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.ReLU(), torch.nn.Linear(16, 16), torch.nn.ReLU(),
+                              torch.nn.Linear(16, 3))  # fmt: skip
+    with torch.no_grad():
+        for layer, (w, b) in zip(net[::2], zip(ours.online[::2], ours.online[1::2], strict=True), strict=True):
+            layer.weight.copy_(w[0].T)
+            layer.bias.copy_(b[0, 0])
+
+
+    target_net = copy.deepcopy(net)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        s, s2 = torch.randn(8, 4, generator=g), torch.randn(8, 4, generator=g)
+        a, r = torch.randint(0, 3, (8,), generator=g), torch.randn(8, generator=g)
+        done = torch.rand(8, generator=g) < 0.3
+        with torch.no_grad():
+            a2 = net(s2).argmax(1)
+            y = r + cfg.gamma * (~done) * target_net(s2).gather(1, a2[:, None])[:, 0]
+        loss = torch.nn.functional.mse_loss(net(s).gather(1, a[:, None])[:, 0], y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        batch = {"obs": s[None], "action": a[None], "reward": r[None], "next_obs": s2[None],
+                 "discount": (cfg.gamma * (~done).float())[None]}  # fmt: skip
+        our_loss = ours.learn(torch.ones(1, dtype=torch.bool), batch)
+        assert our_loss[0].item() == pytest.approx(loss.item(), rel=1e-5)
+    for layer, (w, b) in zip(net[::2], zip(ours.online[::2], ours.online[1::2], strict=True), strict=True):
+        assert torch.allclose(layer.weight.T, w[0], atol=1e-6)
+        assert torch.allclose(layer.bias, b[0, 0], atol=1e-6)

@@ -210,5 +210,5 @@ def test_classified_running_loss_follows_td_errors():
     cfg = Config(selection="classified", batch_size=4, buffer_size=40, learning_starts=1, ecms_loss_decay=0.5)
     replay = Replay(cfg, n_envs=1, obs_dim=1)
     batch = {"from_obstacle_pool": torch.tensor([[True, True, False, False]])}
-    replay.observe_td(batch, torch.tensor([[4.0, 2.0, 1.0, 1.0]]), torch.tensor([True]))
+    replay.observe_td(batch, torch.tensor([[4.0, 2.0, 1.0, 1.0]]))
     assert replay.pool_loss[:, 0].tolist() == [0.5 * 1 + 0.5 * 3.0, 0.5 * 1 + 0.5 * 1.0]

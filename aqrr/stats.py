@@ -1,0 +1,211 @@
+"""Interval estimates for the study: means, IQMs and probabilities of improvement with bootstrap CIs.
+
+Everything goes through ``scipy.stats.bootstrap`` with a seeded generator, so a report is reproducible.
+rliable would cover the same ground but ignores its seed and does not import beside pandas 3.
+
+Conventions:
+- CIs are percentile bootstrap intervals (95% by default). BCa is undefined when every value is equal
+  (a success rate of 1.0 over all seeds is common here); percentile intervals stay defined.
+- "Stratified" means every stratum (a scenario, or an evaluation map) is resampled on its own and the
+  statistic is computed on the pooled resample, as in Agarwal et al. (2021).
+- NaN values are dropped before anything is computed (an optimality ratio is NaN for a failed episode).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy import stats as _st
+
+CONFIDENCE = 0.95
+N_RESAMPLES = 5000
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A point estimate with its confidence interval [low, high] and the sample size it came from."""
+
+    value: float
+    low: float
+    high: float
+    n: int
+
+    def fmt(self, digits: int = 3) -> str:
+        """'0.105 [0.101, 0.109]' -- the form every table in the report uses."""
+        if np.isnan(self.value):
+            return "n/a"
+        return f"{self.value:.{digits}f} [{self.low:.{digits}f}, {self.high:.{digits}f}]"
+
+    def __str__(self) -> str:
+        return self.fmt()
+
+    def contains(self, x: float) -> bool:
+        return bool(self.low <= x <= self.high)
+
+
+NAN = Estimate(float("nan"), float("nan"), float("nan"), 0)
+
+
+def _clean(x) -> np.ndarray:
+    a = np.asarray(x, dtype=float).ravel()
+    return a[~np.isnan(a)]
+
+
+def bootstrap_ci(
+    samples: Sequence,
+    statistic: Callable[..., np.ndarray],
+    *,
+    confidence: float = CONFIDENCE,
+    n_resamples: int = N_RESAMPLES,
+    seed: int = 0,
+) -> Estimate:
+    """Percentile bootstrap CI of ``statistic(*samples, axis=-1)``, each sample resampled independently.
+
+    ``statistic`` must be vectorised: it receives arrays with the resamples on the leading axes and the
+    observations on the last axis. Samples with fewer than two observations are dropped (scipy cannot
+    resample them); with none left the result is NaN.
+    """
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    clean = [_clean(s) for s in samples]
+    clean = [s for s in clean if s.size >= 2]
+    if not clean:
+        return NAN
+    value = float(statistic(*clean, axis=-1))
+    n = int(sum(s.size for s in clean))
+    # Keep each vectorised call near 1e7 numbers so a 10,000-observation pool fits in memory.
+    batch = max(1, min(n_resamples, 10_000_000 // n))
+    res = _st.bootstrap(
+        tuple(clean),
+        statistic,
+        n_resamples=n_resamples,
+        batch=batch,
+        vectorized=True,
+        paired=False,
+        axis=-1,
+        confidence_level=confidence,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    )
+    return Estimate(value, float(res.confidence_interval.low), float(res.confidence_interval.high), n)
+
+
+def _pooled(*samples):
+    # scipy hands every stratum with the same leading (resample) axes; join them along the observations.
+    return np.concatenate(samples, axis=-1)
+
+
+def _mean(*samples, axis=-1):
+    return np.mean(_pooled(*samples), axis=-1)
+
+
+def _iqm(*samples, axis=-1):
+    return _st.trim_mean(_pooled(*samples), 0.25, axis=-1)
+
+
+def _median(*samples, axis=-1):
+    return np.median(_pooled(*samples), axis=-1)
+
+
+def mean_ci(x, **kw) -> Estimate:
+    """Mean of ``x`` with a bootstrap CI (one stratum)."""
+    return bootstrap_ci([x], _mean, **kw)
+
+
+def iqm(x) -> float:
+    """Interquartile mean: the mean of the middle 50% (scipy's trim_mean with 25% cut from each end)."""
+    a = _clean(x)
+    return float(_st.trim_mean(a, 0.25)) if a.size else float("nan")
+
+
+def iqm_ci(strata: Sequence, **kw) -> Estimate:
+    """IQM of the pooled strata with a stratified bootstrap CI. Pass ``[x]`` for a single stratum."""
+    return bootstrap_ci(list(strata), _iqm, **kw)
+
+
+def median_ci(strata: Sequence, **kw) -> Estimate:
+    """Median of the pooled strata with a stratified bootstrap CI."""
+    return bootstrap_ci(list(strata), _median, **kw)
+
+
+def prob_improvement(x, y) -> float:
+    """P(X > Y) for one draw from each sample, counting ties as 1/2 (the Mann-Whitney U statistic / nm)."""
+    x, y = _clean(x), _clean(y)
+    if not x.size or not y.size:
+        return float("nan")
+    return float(_poi(x, y))
+
+
+def _poi(x, y, axis=-1):
+    # Ranks of the pooled sample give U = (sum of x's midranks) - n(n+1)/2; midranks make a tie count 1/2.
+    n, m = x.shape[-1], y.shape[-1]
+    ranks = _st.rankdata(np.concatenate([x, y], axis=-1), axis=-1)
+    u = ranks[..., :n].sum(axis=-1) - n * (n + 1) / 2
+    return u / (n * m)
+
+
+def prob_improvement_ci(pairs: Sequence[tuple], **kw) -> Estimate:
+    """P(X > Y) averaged over strata, with a stratified bootstrap CI.
+
+    ``pairs`` is a list of (x, y) per stratum (e.g. one per scenario); every x and y is resampled on its
+    own, and the statistic is the mean over strata of each stratum's P(X > Y), as rliable defines it.
+    """
+    pairs = [(_clean(x), _clean(y)) for x, y in pairs]
+    pairs = [(x, y) for x, y in pairs if x.size >= 2 and y.size >= 2]
+    if not pairs:
+        return NAN
+    flat = [a for xy in pairs for a in xy]
+
+    def stat(*s, axis=-1):
+        return np.mean([_poi(s[2 * i], s[2 * i + 1]) for i in range(len(pairs))], axis=0)
+
+    value = float(np.mean([_poi(x, y) for x, y in pairs]))
+    est = bootstrap_ci(flat, stat, **kw)
+    return Estimate(value, est.low, est.high, est.n)
+
+
+def ratio_ci(x, y, **kw) -> Estimate:
+    """mean(x) / mean(y) with a bootstrap CI, x and y resampled independently (e.g. variant vs DDQN)."""
+
+    def stat(a, b, axis=-1):
+        return np.mean(a, axis=-1) / np.mean(b, axis=-1)
+
+    return bootstrap_ci([x, y], stat, **kw)
+
+
+def mean_band(x: np.ndarray, *, confidence: float = CONFIDENCE, n_resamples: int = 2000, seed: int = 0):
+    """Per-column mean and percentile bootstrap band of a [seeds, T] array (learning-curve bands).
+
+    Returns (mean, low, high), each of shape [T]. With a single seed the band collapses onto the mean.
+    """
+    x = np.asarray(x, dtype=float)
+    mean = np.nanmean(x, axis=0)
+    if x.shape[0] < 2:
+        return mean, mean.copy(), mean.copy()
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, x.shape[0], size=(n_resamples, x.shape[0]))
+    boot = np.nanmean(x[idx], axis=1)  # [n_resamples, T]
+    alpha = (1 - confidence) / 2
+    low, high = np.quantile(boot, [alpha, 1 - alpha], axis=0)
+    return mean, low, high
+
+
+def per_training(episodes: pd.DataFrame, last: int = 10) -> pd.DataFrame:
+    """One row per training (seed): means over its last ``last`` episodes of return, steps, reward per step,
+    and the standard deviation of its return there (the paper's "stability" in late training)."""
+    ep = episodes.sort_values(["seed", "episode"])
+    tail = ep.groupby("seed", group_keys=False).tail(last)
+    tail = tail.assign(reward_per_step=tail["return"] / tail["steps"].clip(lower=1))
+    g = tail.groupby("seed")
+    return pd.DataFrame(
+        {
+            "average_return": g["return"].mean(),
+            "average_steps": g["steps"].mean(),
+            "average_reward_per_step": g["reward_per_step"].mean(),
+            "return_std": g["return"].std(ddof=0),
+            "success": g["success"].mean(),
+        }
+    )

@@ -1,0 +1,97 @@
+# The study: 14 train stages (scenario x variant) and the report. `dvc repro` runs what is out of date.
+# Each train stage runs notebooks/train.py through papermill (the .py is converted on the fly).
+# TQDM_MININTERVAL: one progress-bar update per 10 s, so a 10-minute stage does not store thousands of
+# progress lines in its executed notebook and HTML.
+stages:
+  train:
+    matrix:
+      scenario: [fixed, random]
+      variant: [ddqn, ms_ddqn, ecms_ddqn, avg_only, redist_only, prio_only, aqrr]
+    cmd: >-
+      mkdir -p runs/${item.scenario} metrics &&
+      jupytext --to ipynb --output - notebooks/train.py
+      | TQDM_MININTERVAL=10 papermill --no-progress-bar - runs/${item.scenario}/${item.variant}.ipynb
+      -p scenario ${item.scenario} -p variant ${item.variant}
+      -p seeds ${study.seeds} -p episodes ${study.episodes} -p device ${study.device} -p threads ${study.threads}
+      -p out runs/${item.scenario}/${item.variant}
+      -p recording runs/${item.scenario}/${item.variant}.rrd
+      -p metrics metrics/${item.scenario}-${item.variant}.json
+      -p params_file params.yaml
+      -p eval_maps ${eval.maps} -p eval_map_base ${eval.map_seed_base}
+      -p trace_seeds ${trace.seeds} -p trace_episodes ${trace.episodes}
+    # The modules a training depends on, not all of aqrr/: editing the report code must not retrain.
+    deps:
+      - aqrr/__init__.py
+      - aqrr/config.py
+      - aqrr/env.py
+      - aqrr/geometry.py
+      - aqrr/scenarios.py
+      - aqrr/nets.py
+      - aqrr/replay.py
+      - aqrr/learner.py
+      - aqrr/evaluate.py
+      - aqrr/recording.py
+      - aqrr/plotting.py
+      - notebooks/train.py
+    params:
+      - study.seeds
+      - study.episodes
+      - study.device
+      - study.threads
+      - config
+      - eval
+      - trace
+    outs:
+      - runs/${item.scenario}/${item.variant}
+      - runs/${item.scenario}/${item.variant}.ipynb
+      - runs/${item.scenario}/${item.variant}.rrd
+    metrics:
+      - metrics/${item.scenario}-${item.variant}.json:
+          cache: false
+
+  report:
+    cmd: >-
+      mkdir -p runs reports &&
+      jupytext --to ipynb --output - notebooks/report.py
+      | papermill --no-progress-bar - runs/report.ipynb
+      -p runs runs -p out reports
+      -p last_episodes ${report.last_episodes} -p n_resamples ${report.n_resamples}
+      -p bootstrap_seed ${report.bootstrap_seed} -p random_maps_shown ${report.random_maps_shown}
+      && jupyter nbconvert --to html --no-input --log-level WARN runs/report.ipynb --output-dir reports/notebooks
+    deps:
+      - aqrr
+      - notebooks/report.py
+      - runs/fixed/ddqn
+      - runs/fixed/ms_ddqn
+      - runs/fixed/ecms_ddqn
+      - runs/fixed/avg_only
+      - runs/fixed/redist_only
+      - runs/fixed/prio_only
+      - runs/fixed/aqrr
+      - runs/random/ddqn
+      - runs/random/ms_ddqn
+      - runs/random/ecms_ddqn
+      - runs/random/avg_only
+      - runs/random/redist_only
+      - runs/random/prio_only
+      - runs/random/aqrr
+      - runs/fixed/ddqn.ipynb
+      - runs/fixed/ms_ddqn.ipynb
+      - runs/fixed/ecms_ddqn.ipynb
+      - runs/fixed/avg_only.ipynb
+      - runs/fixed/redist_only.ipynb
+      - runs/fixed/prio_only.ipynb
+      - runs/fixed/aqrr.ipynb
+      - runs/random/ddqn.ipynb
+      - runs/random/ms_ddqn.ipynb
+      - runs/random/ecms_ddqn.ipynb
+      - runs/random/avg_only.ipynb
+      - runs/random/redist_only.ipynb
+      - runs/random/prio_only.ipynb
+      - runs/random/aqrr.ipynb
+    params:
+      - report
+    outs:
+      - runs/report.ipynb
+      - reports:
+          cache: false

@@ -1,0 +1,64 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.6
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # The study report
+#
+# Reads every run under `runs`, writes the tables (Markdown + CSV), figures (PNG), the HTML of each
+# executed train notebook and `README.md` into `out`, and shows the main results here.
+
+# %%
+import time
+from pathlib import Path
+
+from IPython.display import Image, Markdown, display
+
+from aqrr import report
+
+# %% tags=["parameters"]
+runs = "runs"  # the study folder: <runs>/<scenario>/<variant>/ and <runs>/<scenario>/<variant>.ipynb
+out = "reports"
+last_episodes = 10  # return, steps and reward per step are taken over the last episodes of each training
+n_resamples = 5000  # bootstrap resamples per interval
+bootstrap_seed = 0
+random_maps_shown = 6  # held-out random maps drawn in the paths figure (the paper's Fig. 10 has six)
+
+# %%
+started = time.time()
+opt = report.Options(
+    last=int(last_episodes),
+    n_resamples=int(n_resamples),
+    seed=int(bootstrap_seed),
+    random_maps_shown=int(random_maps_shown),
+)
+readme = report.write_report(runs, out, opt, started=started)
+print(f"wrote {readme} in {time.time() - started:.1f} s")
+
+# %% [markdown]
+# ## Tables 2 and 3 beside the paper, and the claims checked
+
+# %%
+tables = Path(out, "tables")
+for name in ("table2_fixed", "table3_random", "improvement_over_ddqn", "claims"):
+    display(Markdown(f"### {name}\n\n" + (tables / f"{name}.md").read_text()))
+
+# %% [markdown]
+# ## Figures
+
+# %%
+for png in sorted(Path(out, "figures").glob("*.png")):
+    print(png.name)
+    display(Image(filename=str(png)))

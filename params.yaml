@@ -1,0 +1,50 @@
+# The study protocol. `dvc repro` reads it; `dvc params diff` shows what changed since the last commit.
+# Which switches each variant turns on (K, n-step, redistribution, selection) lives in aqrr.config.PRESETS.
+
+study:
+  seeds: 100          # trainings per (scenario, variant): seeds 0..99 (paper §4.2: 100 trainings)
+  episodes: 100       # episodes per training (Table 1: maximum number of iterations)
+  device: cpu
+  threads: 1         # torch CPU threads; the per-seed matmuls are tiny, extra threads mostly wait
+
+# Paper Table 1, applied to every variant (they override the preset; the presets share these defaults).
+config:
+  eps_start: 0.99         # initial exploration factor
+  eps_end: 0.01           # minimum exploration factor
+  gamma: 0.6              # reward attenuation factor
+  lr: 0.001               # learning rate
+  target_sync: 100        # update step interval C
+  expand_c: 1.5           # expansion factor c (used when selection is reward-prioritized)
+  top_h: 0.5              # selection probability h (idem)
+  max_episode_steps: 1000 # maximum number of steps per episode
+  buffer_size: 20000      # replay buffer size
+  learning_starts: 500    # minimum exploration number
+  batch_size: 128
+  eps_decay_episodes: 90  # not in the paper: epsilon reaches its floor at episode 90 (our choice)
+  # Average estimation coefficient K = 5 is set by the presets that average (avg_only, aqrr).
+
+# Greedy evaluation of the random scenario: map seeds base + i, i < maps. Training maps are drawn in
+# [0, 2**31), so these are disjoint from every training map, and the same for every variant.
+eval:
+  maps: 100
+  map_seed_base: 2147483648   # 2**31
+
+# Training trajectories written to the rerun recordings.
+trace:
+  seeds: 3        # seeds 0..2
+  episodes: 4     # evenly spaced from the first episode to the last
+
+report:
+  last_episodes: 10     # paper §4.2: return and reward per step over the last 10 episodes of each training
+  n_resamples: 5000     # bootstrap resamples per interval
+  bootstrap_seed: 0
+  random_maps_shown: 6  # the paper's Fig. 10 shows six random maps
+
+# `python -m aqrr.smoke` (make smoke) merges this over the values above in a temporary copy of the repo
+# and runs the same pipeline there. Nothing else reads it. Semantics stay those of the study (1000 steps
+# per episode): only the sizes shrink.
+smoke:
+  study: {seeds: 2, episodes: 3}
+  eval: {maps: 3}
+  trace: {seeds: 1, episodes: 2}
+  report: {n_resamples: 200, random_maps_shown: 3}

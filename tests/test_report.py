@@ -1,0 +1,99 @@
+"""The report's metrics on hand-made runs: last-10 means, the paper's tables, claims computed from numbers."""
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from aqrr import report
+
+
+def _episodes(seeds: int, episodes: int, ret, steps) -> pd.DataFrame:
+    rows = [
+        {
+            "seed": s,
+            "episode": e,
+            "return": ret(s, e),
+            "steps": steps(s, e),
+            "success": True,
+            "collision": False,
+            "epsilon": 0.5,
+        }
+        for s in range(seeds)
+        for e in range(episodes)
+    ]
+    return pd.DataFrame(rows)
+
+
+def test_per_training_uses_last_episodes_only():
+    # Episodes 0..9 have return 0 and 100 steps; episodes 10..19 return 2*(seed+1) in 10 steps.
+    ep = _episodes(3, 20, lambda s, e: 0.0 if e < 10 else 2.0 * (s + 1), lambda s, e: 100 if e < 10 else 10)
+    pt = report.per_training(ep.sample(frac=1.0, random_state=0), last=10)  # order must not matter
+    np.testing.assert_allclose(pt["average_return"], [2.0, 4.0, 6.0])
+    np.testing.assert_allclose(pt["average_steps"], [10.0, 10.0, 10.0])
+    np.testing.assert_allclose(pt["average_reward_per_step"], [0.2, 0.4, 0.6])
+    np.testing.assert_allclose(pt["return_std"], 0.0)
+
+
+def test_reward_per_step_is_mean_of_ratios():
+    # Two last episodes: 1/1 and 9/9 -> mean of ratios 1.0 (mean return / mean steps would also be 1.0),
+    # 1/1 and 9/3 -> (1 + 3) / 2 = 2.0, not 10 / 4 = 2.5.
+    ep = _episodes(1, 2, lambda s, e: [1.0, 9.0][e], lambda s, e: [1, 3][e])
+    assert report.per_training(ep, last=2)["average_reward_per_step"].iloc[0] == pytest.approx(2.0)
+
+
+def test_paper_tables_and_consistency():
+    paper = report.paper_tables()
+    assert len(paper) == 2 * 4 * 4
+    hit = paper[(paper.scenario == "fixed") & (paper.metric == "average_return") & (paper.variant == "aqrr")]
+    assert hit.value.iloc[0] == 9.337
+    assert "8 columns" in report.paper_consistency(paper)
+
+
+def test_eval_round_trip(tmp_path):
+    table = pd.DataFrame({"seed": [0, 1], "map_seed": [-1, -1], "optimality_ratio": [1.1, np.nan]})
+    paths = [np.zeros((3, 2)), np.arange(10.0).reshape(5, 2)]
+    report.save_eval(table, paths, tmp_path)
+    t, p = report.load_eval(tmp_path)
+    pd.testing.assert_frame_equal(t, table)
+    assert [x.tolist() for x in p] == [x.tolist() for x in paths]
+    with pytest.raises(ValueError, match="paths"):
+        report.save_eval(table, paths[:1], tmp_path)
+
+
+def _study(aqrr_gain: float) -> dict:
+    rng = np.random.default_rng(0)
+    study = {}
+    for s in report.SCENARIOS:
+        for v in report.VARIANTS:
+            gain = aqrr_gain if v == "aqrr" else 0.0
+            noise = rng.normal(0, 0.01, (30, 12))
+            ep = _episodes(30, 12, lambda a, e, g=gain, n=noise: 5.0 + g + n[a, e], lambda a, e: 50)
+            time_s = 1.0 if v == "aqrr" else 2.0
+            study[(s, v)] = report.Run(s, v, Path("."), {}, {"wall_time_per_training_s": time_s}, ep)
+    return study
+
+
+def test_claims_follow_the_numbers():
+    opt = report.Options(n_resamples=500)
+    better = report.claims(_study(aqrr_gain=1.0), opt).set_index("claim")["verdict"]
+    assert better["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "supported"
+    assert better["random: AQRR-DDQN has the shortest average time (Table 3)"] == "supported"
+    assert better["fixed: AQRR-DDQN improves reward per step over DDQN"] == "supported"
+    # 1/5 higher reward per step is a 20% improvement: the paper's 11.43% is outside our CI.
+    assert better["fixed: AQRR-DDQN improves it by about 11.43% (the paper's figure)"] == "not supported"
+    worse = report.claims(_study(aqrr_gain=-1.0), opt).set_index("claim")["verdict"]
+    assert worse["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "not supported"
+    assert worse["random: AQRR-DDQN improves reward per step over DDQN"] == "not supported"
+
+
+def test_ablation_and_improvement_tables():
+    opt = report.Options(n_resamples=300)
+    study = _study(aqrr_gain=1.0)
+    imp = report.improvement(study, opt).set_index(["scenario", "variant"])
+    assert imp.loc[("fixed", "aqrr"), "ours_pct"] == pytest.approx(20.0, abs=0.5)
+    assert imp.loc[("fixed", "ms_ddqn"), "paper_pct"] == 5.38
+    abl = report.ablation(study, opt).set_index(["scenario", "variant"])
+    assert abl.loc[("both", "aqrr"), "p_better_than_ddqn"].value == 1.0
+    assert abl.loc[("fixed", "ddqn"), "p_better_than_ddqn"].value == pytest.approx(0.5)

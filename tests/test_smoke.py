@@ -1,0 +1,38 @@
+"""The pipeline at smoke size: `python -m aqrr.smoke` runs every train stage and the report (dvc repro)."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from aqrr import smoke
+
+
+def test_smoke_params_merge_sizes_only():
+    params = {
+        "study": {"seeds": 100, "episodes": 100, "device": "cpu"},
+        "config": {"max_episode_steps": 1000},
+        "smoke": {"study": {"seeds": 2, "episodes": 3}},
+    }
+    got = smoke.smoke_params(params)
+    assert got == {
+        "study": {"seeds": 2, "episodes": 3, "device": "cpu"},
+        "config": {"max_episode_steps": 1000},
+    }
+
+
+@pytest.mark.slow
+def test_smoke_end_to_end(tmp_path):
+    env = dict(os.environ, SMOKE_DIR=str(tmp_path))
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    proc = subprocess.run(
+        [sys.executable, "-m", "aqrr.smoke"], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    work = tmp_path / "repo"
+    readme = (work / "reports" / "README.md").read_text()
+    assert "Table 2" in readme and "Which of the paper's claims" in readme
+    assert list((work / "runs").glob("*/*.rrd")), "no rerun recording"
+    assert (work / "reports" / "notebooks" / "train-fixed-aqrr.html").exists()

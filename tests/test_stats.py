@@ -1,0 +1,94 @@
+"""Closed-form checks of the interval estimates in aqrr.stats."""
+
+import numpy as np
+import pytest
+
+from aqrr import stats
+
+
+def test_prob_improvement_hand_made():
+    # Each x beats each y: 1. Every pair tied: 1/2. x=[1,2] vs y=[2,3]: only (2,2) is a tie -> 0.5/4.
+    assert stats.prob_improvement([1, 2, 3], [0, 0, 0]) == 1.0
+    assert stats.prob_improvement([0, 0], [1, 5]) == 0.0
+    assert stats.prob_improvement([4, 4, 4], [4, 4]) == 0.5
+    assert stats.prob_improvement([1, 2], [2, 3]) == pytest.approx(0.125)
+    # Against brute force on random data with many ties.
+    rng = np.random.default_rng(3)
+    x, y = rng.integers(0, 5, 40), rng.integers(0, 5, 30)
+    brute = np.mean((x[:, None] > y[None, :]) + 0.5 * (x[:, None] == y[None, :]))
+    assert stats.prob_improvement(x, y) == pytest.approx(brute)
+
+
+def test_prob_improvement_ci_averages_strata():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=50), rng.normal(size=50)
+    # Stratum 1: x always wins (P=1); stratum 2: the same sample against itself (P=1/2) -> mean 0.75.
+    est = stats.prob_improvement_ci([(a + 100, a), (b, b)])
+    assert est.value == pytest.approx(0.75)
+    assert est.low <= 0.75 <= est.high
+    assert est.high - est.low < 0.25
+
+
+def test_iqm_known_array():
+    # trim_mean(0.25) of 0..7 drops {0,1} and {6,7}: mean(2,3,4,5) = 3.5. An outlier does not move it.
+    assert stats.iqm(np.arange(8)) == 3.5
+    assert stats.iqm([2, 3, 4, 5, 0, 1, 7, 1e9]) == 3.5
+    assert np.isnan(stats.iqm([]))
+
+
+def test_iqm_ci_is_stratified():
+    # Two strata at very different levels: a stratified resample always keeps 50/50 of each, so the pooled
+    # IQM stays near the middle; the CI is narrow compared with the gap.
+    rng = np.random.default_rng(1)
+    lo, hi = rng.normal(0, 1, 100), rng.normal(10, 1, 100)
+    est = stats.iqm_ci([lo, hi])
+    assert est.value == pytest.approx(stats.iqm(np.concatenate([lo, hi])))
+    assert est.low <= est.value <= est.high
+    assert est.n == 200
+
+
+def test_mean_ci_contains_mean_and_shrinks_with_n():
+    rng = np.random.default_rng(2)
+    widths = []
+    for n in (10, 100, 1000):
+        x = rng.normal(5, 2, n)
+        est = stats.mean_ci(x)
+        assert est.value == pytest.approx(x.mean())
+        assert est.low < x.mean() < est.high
+        widths.append(est.high - est.low)
+    assert widths[0] > widths[1] > widths[2]
+    # Width of a 95% CI of a mean is about 2 * 1.96 * sd / sqrt(n).
+    assert widths[2] == pytest.approx(2 * 1.96 * 2 / np.sqrt(1000), rel=0.15)
+
+
+def test_seeded_reproducibility():
+    x = np.random.default_rng(4).normal(size=60)
+    assert stats.mean_ci(x, seed=7) == stats.mean_ci(x, seed=7)
+    assert stats.mean_ci(x, seed=7) != stats.mean_ci(x, seed=8)
+
+
+def test_constant_data_and_nans():
+    est = stats.mean_ci([1.0] * 20)
+    assert (est.value, est.low, est.high) == (1.0, 1.0, 1.0)
+    est = stats.mean_ci([1.0, np.nan, 3.0])  # NaN dropped
+    assert est.value == 2.0 and est.n == 2
+    assert np.isnan(stats.mean_ci([np.nan, 1.0]).value)  # one observation cannot be resampled
+    assert stats.NAN.fmt() == "n/a"
+
+
+def test_ratio_ci():
+    est = stats.ratio_ci([2.0, 2.0, 2.0], [1.0, 1.0, 1.0])
+    assert (est.value, est.low, est.high) == (2.0, 2.0, 2.0)
+
+
+def test_mean_band():
+    x = np.array([[0.0, 1.0, 2.0], [2.0, 3.0, 4.0]])
+    mean, low, high = stats.mean_band(x)
+    np.testing.assert_allclose(mean, [1.0, 2.0, 3.0])
+    assert np.all(low <= mean) and np.all(mean <= high)
+    assert np.all(low >= x.min(axis=0)) and np.all(high <= x.max(axis=0))
+
+
+def test_bad_confidence():
+    with pytest.raises(ValueError, match="confidence"):
+        stats.mean_ci([1, 2, 3], confidence=95)

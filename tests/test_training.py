@@ -1,0 +1,168 @@
+"""The training loop end to end on the path-planning env: presets, seeds, resume, bad input, divergence."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from aqrr.cli import main
+from aqrr.config import PRESETS, ConfigError, preset
+from aqrr.evaluate import evaluate, held_out_map_seeds
+from aqrr.learner import StoppedEarly, TrainingDiverged, train
+
+SMALL = {"learning_starts": 64, "batch_size": 32, "buffer_size": 2000, "target_sync": 20}
+
+
+@pytest.mark.parametrize("name", list(PRESETS))
+def test_every_preset_trains_a_few_hundred_steps(name):
+    cfg = PRESETS[name].replace(episodes=1000, **SMALL)
+    result = train(cfg, [0, 1], scenario="random", progress=False, max_steps=300)
+    assert result.metrics["lockstep_steps"] == 300
+    assert result.metrics["gradient_steps"] > 0
+    assert np.isfinite(result.episodes["mean_loss"].dropna()).all()
+    ep = result.episodes
+    assert (ep["steps"] >= 1).all() and (ep["steps"] <= cfg.max_episode_steps).all()
+    assert ((ep["success"] | ep["collision"] | ep["truncated"]) == 1).all()  # every episode ended one way
+    assert np.allclose(
+        ep["path_length"], ep["steps"] * 0.4, atol=0.4 + 1e-6
+    )  # at most the collision step lost
+
+
+def _no_wall(df: pd.DataFrame) -> pd.DataFrame:
+    return df.drop(columns=["wall_time"])
+
+
+def test_same_seeds_same_run_different_seeds_differ():
+    cfg = preset("aqrr").replace(episodes=4, **SMALL)
+    a = train(cfg, [0, 1], scenario="random", progress=False)
+    b = train(cfg, [0, 1], scenario="random", progress=False)
+    c = train(cfg, [5, 6], scenario="random", progress=False)
+    assert _no_wall(a.episodes).equals(_no_wall(b.episodes))
+    assert all(torch.equal(p, q) for p, q in zip(a.weights, b.weights, strict=True))
+    assert not np.array_equal(a.episodes["return"], c.episodes["return"])
+    assert not torch.equal(a.weights[0], c.weights[0])
+
+
+def test_a_seed_trains_the_same_alone_until_learning_starts():
+    """Before learning starts only the env and exploration act; seed 0's first episode must not depend on
+    which other seeds share the batch for its map and start (the env stream is per seed)."""
+    cfg = preset("ddqn").replace(
+        episodes=1, eps_start=0.0, eps_end=0.0, learning_starts=2000, buffer_size=2000
+    )
+    alone = train(cfg, [3], scenario="random", progress=False)
+    batch = train(cfg, [3, 4, 5], scenario="random", progress=False)
+    cols = ["steps", "return", "success", "collision", "path_length"]
+    assert alone.episodes[cols].iloc[0].equals(batch.episodes[batch.episodes["seed"] == 3][cols].iloc[0])
+
+
+@pytest.mark.parametrize("name", ["ddqn", "aqrr", "ecms_ddqn"])
+def test_resume_after_a_kill_is_identical(tmp_path, name):
+    cfg = preset(name).replace(episodes=6, checkpoint_every=2, **SMALL)
+    full = train(cfg, [0, 1, 2], scenario="random", out=tmp_path / "full", progress=False)
+    with pytest.raises(StoppedEarly):
+        train(
+            cfg, [0, 1, 2], scenario="random", out=tmp_path / "cut", progress=False, stop_after_checkpoints=1
+        )
+    assert (tmp_path / "cut" / "checkpoint.pt").exists() and not (tmp_path / "cut" / "metrics.json").exists()
+    resumed = train(cfg, [0, 1, 2], scenario="random", out=tmp_path / "cut", progress=False, resume=True)
+    assert _no_wall(full.episodes).equals(_no_wall(resumed.episodes))
+    assert all(torch.equal(p, q) for p, q in zip(full.weights, resumed.weights, strict=True))
+    m_full = json.loads((tmp_path / "full" / "metrics.json").read_text())
+    m_cut = json.loads((tmp_path / "cut" / "metrics.json").read_text())
+    for key in m_full:
+        if "wall_time" not in key:
+            assert m_full[key] == m_cut[key], key
+
+
+def test_resume_refuses_a_different_config(tmp_path):
+    cfg = preset("ddqn").replace(episodes=4, checkpoint_every=1, **SMALL)
+    with pytest.raises(StoppedEarly):
+        train(cfg, [0], out=tmp_path, progress=False, stop_after_checkpoints=1)
+    with pytest.raises(ConfigError, match="gamma"):
+        train(cfg.replace(gamma=0.9), [0], out=tmp_path, progress=False, resume=True)
+
+
+def test_divergence_stops_with_a_clear_error_and_keeps_the_checkpoint(tmp_path):
+    cfg = preset("ddqn").replace(episodes=50, checkpoint_every=1, lr=1e30, **SMALL)
+    with pytest.raises(TrainingDiverged, match="NaN or inf"):
+        train(cfg, [0], scenario="random", out=tmp_path, progress=False)
+    assert (tmp_path / "checkpoint.pt").exists()
+    assert not (tmp_path / "weights.pt").exists()
+
+
+def test_evaluate_runs_every_seed_on_every_map(tmp_path):
+    cfg = preset("ddqn").replace(episodes=2, **SMALL)
+    train(cfg, [0, 1], scenario="random", out=tmp_path, progress=False)
+    maps = held_out_map_seeds(3)
+    ev = evaluate(tmp_path, "random", maps)
+    t = ev.table
+    assert len(t) == 6 and sorted(set(t["map_seed"])) == maps and sorted(set(t["seed"])) == [0, 1]
+    assert len(ev.paths) == 6
+    for row, path in zip(t.itertuples(), ev.paths, strict=True):
+        assert len(path) == row.steps + 1
+        assert np.isclose(np.linalg.norm(np.diff(path, axis=0), axis=1).sum(), row.path_length)
+    assert (t["shortest_path"] > 10).all()  # start in the upper band, goal in the lower one
+    fixed = evaluate(tmp_path, "fixed")
+    assert list(fixed.table["map_seed"]) == [-1, -1]
+
+
+BAD = [
+    (["--variant", "nope"], "unknown variant"),
+    (["--scenario", "maze"], "unknown scenario"),
+    (["--seeds", "0"], "must be > 0"),
+    (["--episodes", "-3"], "must be > 0"),
+    (["--set", "top_h=1.5"], "top_h"),
+    (["--set", "expand_c=0.5"], "expand_c"),
+    (["--set", "avg_k=0"], "avg_k"),
+    (["--set", "batch_size=30000"], "batch_size"),
+    (["--set", "colour=red"], "unknown config field"),
+]
+
+
+@pytest.mark.parametrize("args,message", BAD)
+def test_cli_rejects_bad_input_in_one_line(tmp_path, capsys, args, message):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) if args[0] in ("--seeds", "--episodes") else _nothing():
+        code = main(["train", "--out", str(out), "--quiet", *args])
+        assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not out.exists()  # nothing half-written
+
+
+def test_cli_resume_with_a_different_config_exits_2(tmp_path, capsys):
+    out = tmp_path / "run"
+    cfg = preset("ddqn").replace(episodes=3, checkpoint_every=1, **SMALL)
+    with pytest.raises(StoppedEarly):
+        train(cfg, [0], out=out, progress=False, stop_after_checkpoints=1)
+    sets = [x for k, v in SMALL.items() for x in ("--set", f"{k}={v}")]
+    code = main(
+        [
+            "train",
+            "--variant",
+            "ddqn",
+            "--episodes",
+            "3",
+            "--out",
+            str(out),
+            "--resume",
+            "--quiet",
+            "--set",
+            "gamma=0.9",
+            "--set",
+            "checkpoint_every=1",
+            *sets,
+        ]
+    )
+    assert code == 2
+    assert "different setup" in capsys.readouterr().err
+
+
+class _nothing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
