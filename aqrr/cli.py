@@ -66,6 +66,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="AQRR-DDQN reproduction: train the DDQN family as a batch of seeds, evaluate greedily, "
         "benchmark. Variants: " + ", ".join(PRESETS) + ".",
     )
+    parser.add_argument(
+        "--threads",
+        type=_positive,
+        default=None,
+        help="torch CPU threads (default: torch's; 1 is best on a shared 2-core box)",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser(
@@ -191,6 +197,10 @@ def _evaluate(args) -> None:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         if args.command == "train":
             _train(args)

@@ -208,15 +208,23 @@ def test_same_seeds_identical_different_seeds_differ_cartpole():
 
 def test_one_update_matches_a_plain_torch_double_dqn():
     """Our stacked learner against a textbook nn.Sequential + torch.optim.Adam Double DQN on one batch."""
-    cfg = Config(hidden=(16, 16), batch_size=8, buffer_size=16, learning_starts=1, gamma=0.9, target_sync=1000)
+    cfg = Config(
+        hidden=(16, 16), batch_size=8, buffer_size=16, learning_starts=1, gamma=0.9, target_sync=1000
+    )
     ours = Learner(cfg, [7], obs_dim=4, n_actions=3)
-    net = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.ReLU(), torch.nn.Linear(16, 16), torch.nn.ReLU(),
-                              torch.nn.Linear(16, 3))  # fmt: skip
+    net = torch.nn.Sequential(
+        torch.nn.Linear(4, 16),
+        torch.nn.ReLU(),
+        torch.nn.Linear(16, 16),
+        torch.nn.ReLU(),
+        torch.nn.Linear(16, 3),
+    )
     with torch.no_grad():
-        for layer, (w, b) in zip(net[::2], zip(ours.online[::2], ours.online[1::2], strict=True), strict=True):
+        for layer, (w, b) in zip(
+            net[::2], zip(ours.online[::2], ours.online[1::2], strict=True), strict=True
+        ):
             layer.weight.copy_(w[0].T)
             layer.bias.copy_(b[0, 0])
-
 
     target_net = copy.deepcopy(net)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -232,8 +240,13 @@ def test_one_update_matches_a_plain_torch_double_dqn():
         opt.zero_grad()
         loss.backward()
         opt.step()
-        batch = {"obs": s[None], "action": a[None], "reward": r[None], "next_obs": s2[None],
-                 "discount": (cfg.gamma * (~done).float())[None]}  # fmt: skip
+        batch = {
+            "obs": s[None],
+            "action": a[None],
+            "reward": r[None],
+            "next_obs": s2[None],
+            "discount": (cfg.gamma * (~done).float())[None],
+        }
         our_loss = ours.learn(torch.ones(1, dtype=torch.bool), batch)
         assert our_loss[0].item() == pytest.approx(loss.item(), rel=1e-5)
     for layer, (w, b) in zip(net[::2], zip(ours.online[::2], ours.online[1::2], strict=True), strict=True):
