@@ -1,0 +1,52 @@
+"""The learner is not tied to the path-planning env: `ddqn` solves CartPole-v1 through gymnasium.make_vec.
+
+The budget (documented in docs/learner.md): 4 seeds x 500 episodes, ε decaying over 250 episodes, γ = 0.99
+(the paper's 0.6 is for path planning), target sync every 250 gradient steps, a 50k buffer; everything else
+is the `ddqn` preset. About 0.5 M env steps in all; several minutes on this 2-core machine, hence `slow`.
+"""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from aqrr.config import preset
+from aqrr.learner import train
+from aqrr.nets import q_values
+
+CARTPOLE = preset("ddqn").replace(
+    gamma=0.99, episodes=500, eps_decay_episodes=250, target_sync=250, max_episode_steps=500,
+    learning_starts=1000, buffer_size=50_000,
+)  # fmt: skip
+
+
+def greedy_returns(weights, n_seeds: int, episodes: int, seed: int) -> np.ndarray:
+    """Mean greedy return per training seed over `episodes` CartPole episodes, all in one vector env."""
+    env = gym.make_vec("CartPole-v1", num_envs=n_seeds * episodes, vectorization_mode="sync")
+    obs, _ = env.reset(seed=seed)
+    total = np.zeros(n_seeds * episodes)
+    running = np.ones(n_seeds * episodes, bool)
+    while running.any():
+        with torch.no_grad():
+            x = torch.as_tensor(obs, dtype=torch.float32).view(n_seeds, episodes, -1)
+            action = q_values(weights, x).argmax(-1).view(-1).numpy()
+        obs, reward, terminated, truncated, _ = env.step(action)
+        total += reward * running
+        running &= ~(terminated | truncated)
+    return total.reshape(n_seeds, episodes).mean(axis=1)
+
+
+@pytest.fixture
+def one_thread():
+    """The budget was measured with one torch thread; float sums may round differently with more."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.mark.slow
+def test_ddqn_solves_cartpole(one_thread):
+    result = train(CARTPOLE, [0, 1, 2, 3], env_id="CartPole-v1", progress=False)
+    returns = greedy_returns(result.weights, 4, episodes=10, seed=1000)
+    assert np.median(returns) >= 475, returns
