@@ -32,6 +32,7 @@ stages:
       - aqrr/evaluate.py
       - aqrr/recording.py
       - aqrr/plotting.py
+      - aqrr/stats.py
       - notebooks/train.py
     params:
       - study.seeds

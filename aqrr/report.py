@@ -680,6 +680,12 @@ def write_report(
     return path
 
 
+def _train_threads(study) -> str:
+    """The torch thread counts the train notebooks were run with (papermill records their parameters)."""
+    counts = sorted({str(r.notebook.get("parameters", {}).get("threads", "?")) for r in study.values()})
+    return ", ".join(counts) or "?"
+
+
 def _span(tm: pd.DataFrame) -> str:
     st, en = pd.to_datetime(tm["start"].dropna(), utc=True), pd.to_datetime(tm["end"].dropna(), utc=True)
     if st.empty:
@@ -785,7 +791,8 @@ def _readme(
         "(kernel start included); train/eval/recording are measured inside it.",
         "",
         f"Machine: {machine.get('cpu')}, {machine.get('cores')} cores, {machine.get('platform')}, Python "
-        f"{machine.get('python')}, torch {machine.get('torch')} ({machine.get('torch_threads')} threads).",
+        f"{machine.get('python')}, torch {machine.get('torch')}; torch threads in the train stages: "
+        f"{_train_threads(study)} (the `threads` parameter; 0 = torch's default).",
         "",
         md_tm,
         "",
