@@ -80,24 +80,23 @@ def test_target_sync_every_c_steps_fills_snapshots_in_turn():
     cfg = Config(hidden=(4,), avg_k=2, target_sync=3, batch_size=2, buffer_size=8, learning_starts=1)
     learner = small_learner(cfg)
     batch = {
-        "obs": torch.randn(1, 2, 3),
+        "obs": torch.randn(1, 2, 3, generator=torch.Generator().manual_seed(0)),
         "action": torch.tensor([[0, 1]]),
         "reward": torch.ones(1, 2),
-        "next_obs": torch.randn(1, 2, 3),
+        "next_obs": torch.randn(1, 2, 3, generator=torch.Generator().manual_seed(1)),
         "discount": torch.full((1, 2), 0.5),
     }
     active = torch.tensor([True])
-    initial = learner.online[0].detach().clone()
+    initial = learner.flat.detach().clone()
     for step in range(1, 7):
         learner.learn(active, batch)
         if step == 3:
-            assert torch.equal(learner.snapshots[0][0, 1], learner.online[0][0].detach())
-            assert torch.equal(learner.snapshots[0][0, 0], initial[0])
+            assert torch.equal(learner.snap_flat[0, 1], learner.flat[0].detach())
+            assert torch.equal(learner.snap_flat[0, 0], initial[0])
     assert learner.snap_count.item() == 3  # initial + syncs at steps 3 and 6
-    assert not torch.equal(learner.snapshots[0][0, 1], learner.online[0][0].detach())  # still the step-3 copy
-    assert torch.equal(
-        learner.snapshots[0][0, 0], learner.online[0][0].detach()
-    )  # step 6 overwrote the oldest
+    # Compare whole parameter vectors: a single layer can stay put when its ReLUs are dead for the batch.
+    assert not torch.equal(learner.snap_flat[0, 1], learner.flat[0].detach())  # still the step-3 copy
+    assert torch.equal(learner.snap_flat[0, 0], learner.flat[0].detach())  # step 6 overwrote the oldest
 
 
 def test_stacked_adam_matches_torch_adam_per_seed_with_masks():
@@ -172,14 +171,14 @@ def test_masked_seed_stays_frozen():
     learner = Learner(cfg, [0, 1], obs_dim=3, n_actions=3)
     before = [p.detach().clone() for p in learner.online]
     batch = {
-        "obs": torch.randn(2, 2, 3),
+        "obs": torch.randn(2, 2, 3, generator=torch.Generator().manual_seed(0)),
         "action": torch.zeros(2, 2, dtype=torch.long),
         "reward": torch.ones(2, 2),
-        "next_obs": torch.randn(2, 2, 3),
+        "next_obs": torch.randn(2, 2, 3, generator=torch.Generator().manual_seed(1)),
         "discount": torch.ones(2, 2),
     }
     learner.learn(torch.tensor([True, False]), batch)
-    assert not torch.equal(learner.online[0][0], before[0][0])
+    assert not torch.equal(learner.flat[0], torch.cat([b[0].flatten() for b in before]))
     for p, b in zip(learner.online, before, strict=True):
         assert torch.equal(p[1], b[1])
     assert learner.grad_steps.tolist() == [1, 0]

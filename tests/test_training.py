@@ -1,5 +1,6 @@
 """The training loop end to end on the path-planning env: presets, seeds, resume, bad input, divergence."""
 
+import contextlib
 import json
 
 import numpy as np
@@ -124,7 +125,7 @@ BAD = [
 @pytest.mark.parametrize("args,message", BAD)
 def test_cli_rejects_bad_input_in_one_line(tmp_path, capsys, args, message):
     out = tmp_path / "run"
-    with pytest.raises(SystemExit) if args[0] in ("--seeds", "--episodes") else _nothing():
+    with pytest.raises(SystemExit) if args[0] in ("--seeds", "--episodes") else contextlib.nullcontext():
         code = main(["train", "--out", str(out), "--quiet", *args])
         assert code == 2
     err = capsys.readouterr().err.strip()
@@ -158,11 +159,3 @@ def test_cli_resume_with_a_different_config_exits_2(tmp_path, capsys):
     )
     assert code == 2
     assert "different setup" in capsys.readouterr().err
-
-
-class _nothing:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
