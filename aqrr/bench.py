@@ -57,7 +57,7 @@ def matmul_reference(E: int = 100, B: int = 128, width: int = 64, repeats: int =
 
 
 def learner_rate(
-    name: str, E: int, steps: int, device: str = "cpu", learning_starts: int | None = None
+    name: str, E: int, steps: int, device: str = "cpu", learning_starts: int | None = None, settle: int = 200
 ) -> float:
     """Agent-updates/s of `train` for preset `name` with E seeds, over `steps` lockstep steps after warm-up:
     two runs from the same start, one `steps` longer; their difference is timed (runs are deterministic)."""
@@ -66,9 +66,8 @@ def learner_rate(
     cfg = preset(name)
     if learning_starts is not None:
         cfg = cfg.replace(learning_starts=learning_starts)
-    warm = (
-        cfg.learning_starts + 200
-    )  # every seed has learnt for a while (redistribution stores at episode end)
+    # `settle` steps past learning_starts: every seed is learning (redistribution stores at episode end).
+    warm = cfg.learning_starts + settle
     seeds = list(range(E))
     t = time.perf_counter()
     r_warm = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm)
@@ -114,14 +113,16 @@ def sb3_rate(steps: int) -> float | None:
 def run_bench(quick: bool = False, as_json: bool = False, device: str = "cpu", seeds=(1, 10, 100)) -> dict:
     from aqrr.envbench import benchmark_env
 
-    steps = {1: 400, 10: 200, 100: 60} if quick else {1: 3000, 10: 1500, 100: 400}
+    steps = {1: 200, 10: 100, 100: 30} if quick else {1: 3000, 10: 1500, 100: 400}
     reference = matmul_reference()
     results = []
     for name in ("ddqn", "aqrr"):
         flops = update_flops(preset(name))
         for E in seeds:
             n = steps.get(E, 200 if quick else 1000)
-            rate = learner_rate(name, E, n, device, learning_starts=200 if quick else None)
+            rate = learner_rate(
+                name, E, n, device, learning_starts=150 if quick else None, settle=50 if quick else 200
+            )
             results.append(
                 {
                     "preset": name,
@@ -136,8 +137,8 @@ def run_bench(quick: bool = False, as_json: bool = False, device: str = "cpu", s
                     f"{name:5s} E={E:<4d} {rate:12,.0f} agent-updates/s   "
                     f"FLOP utilisation {results[-1]['flop_utilization']:.1%}"
                 )
-    env = benchmark_env(num_envs=100, scenario="random", steps=300 if quick else 2000)
-    sb3 = sb3_rate(300 if quick else 2000)
+    env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000)
+    sb3 = sb3_rate(200 if quick else 2000)
     report = {
         "machine": machine(),
         "device": device,
@@ -155,7 +156,11 @@ def run_bench(quick: bool = False, as_json: bool = False, device: str = "cpu", s
     if as_json:
         print(json.dumps(report, indent=2))
     else:
-        print(f"matmul reference: {reference / 1e9:.1f} GFLOP/s; env: {env}; SB3 DQN: {sb3} env-steps/s")
+        sb3_text = "not installed" if sb3 is None else f"{sb3:,.0f} env-steps/s"
+        print(
+            f"matmul reference: {reference / 1e9:.1f} GFLOP/s; vector env (N=100, random): "
+            f"{env['env_steps_per_s']:,.0f} env-steps/s; SB3 DQN: {sb3_text}"
+        )
         for k in ("aqrr_e100_over_e1", "aqrr_e100_over_sb3"):
             if k in report:
                 print(f"{k}: {report[k]:.1f}x")
