@@ -1,8 +1,26 @@
 """aqrr: a reproduction of AQRR-DDQN (CMC 2024) for 2D robot path planning.
 
-Importing the package registers the gymnasium environment ``aqrr/PathPlanning-v0``.
+Importing the package registers the gymnasium environment ``aqrr/PathPlanning-v0``. The learner's API is
+re-exported lazily, so that `gymnasium.make("aqrr/PathPlanning-v0")` does not import torch:
+``aqrr.PRESETS``, ``aqrr.Config`` and ``aqrr.train``. Greedy evaluation is ``aqrr.evaluate.evaluate``
+(``aqrr.evaluate`` is its module).
 """
 
 from aqrr.env import register_envs as _register_envs
 
 _register_envs()
+
+_LAZY = {
+    "PRESETS": ("aqrr.config", "PRESETS"),
+    "Config": ("aqrr.config", "Config"),
+    "train": ("aqrr.learner", "train"),
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        return getattr(importlib.import_module(module), attr)
+    raise AttributeError(f"module 'aqrr' has no attribute {name!r}")

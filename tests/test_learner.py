@@ -251,3 +251,10 @@ def test_one_update_matches_a_plain_torch_double_dqn():
     for layer, (w, b) in zip(net[::2], zip(ours.online[::2], ours.online[1::2], strict=True), strict=True):
         assert torch.allclose(layer.weight.T, w[0], atol=1e-6)
         assert torch.allclose(layer.bias, b[0, 0], atol=1e-6)
+
+
+def test_package_exports_the_learner_api():
+    import aqrr
+
+    assert aqrr.PRESETS["aqrr"].avg_k == 5 and aqrr.train is train
+    assert isinstance(aqrr.Config(), Config)
