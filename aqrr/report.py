@@ -17,8 +17,6 @@ Metric definitions (paper §4.1(4); see docs/study.md for the reasoning):
 from __future__ import annotations
 
 import json
-import os
-import platform
 import time
 from dataclasses import dataclass, field
 from importlib import resources
@@ -28,6 +26,7 @@ import numpy as np
 import pandas as pd
 
 from aqrr import stats
+from aqrr.bench import machine_info
 from aqrr.evaluate import load_eval, save_eval  # noqa: F401  (re-exported for the notebooks)
 from aqrr.plotting import COLORS, LABELS, plot_learning_curves, plot_paths_on_map, shortest  # noqa: F401
 from aqrr.stats import per_training
@@ -66,28 +65,6 @@ class Run:
     eval_paths: list[np.ndarray] | None = None
     stage: dict = field(default_factory=dict)
     notebook: dict = field(default_factory=dict)  # papermill metadata of the executed notebook
-
-
-def machine_info() -> dict:
-    """The machine a stage ran on, without naming the host."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import torch
-
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-    }
 
 
 def _json(path: Path) -> dict:
