@@ -648,7 +648,7 @@ def write_report(
     md_tm = table(
         "wall_time", tm, to_markdown(tm.assign(start=tm["start"].map(_clock), end=tm["end"].map(_clock)))
     )
-    machine = next((r.stage["machine"] for r in study.values() if "machine" in r.stage), machine_info())
+    machine = machine_info()  # the report stage runs on the machine the train stages ran on
     readme = _readme(
         study, opt, md_tables, md_imp, md_abl, md_ev, md_cl, cl, figs, md_tm, tm, machine, html, paper
     )
