@@ -24,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from aqrr.config import Config, ConfigError
-from aqrr.nets import StackedAdam, flatten, init_params, q_values, unflatten
+from aqrr.nets import StackedAdam, flatten, forward, init_params, q_values, td_loss_grad, unflatten, with_ones
 from aqrr.replay import EpisodeStager, Replay
 
 PATH_PLANNING = "aqrr/PathPlanning-v0"
@@ -41,6 +41,11 @@ EPISODE_COLUMNS = (
     "mean_loss",
     "mean_q",
     "wall_time",
+)
+
+
+CHUNK_NETS = (
+    128  # networks evaluated per chunk on a CPU; tuned by timing learn() at E = 100 (docs/learner.md)
 )
 
 
@@ -63,15 +68,18 @@ class Learner:
         self.cfg, self.device = cfg, torch.device(device)
         E, K = len(seeds), cfg.avg_k
         self.sizes = (obs_dim, *cfg.hidden, n_actions)
-        self.flat = flatten(init_params(seeds, self.sizes, device)).requires_grad_()
+        self.flat = flatten(init_params(seeds, self.sizes, device))
         # Snapshots [E, K, P]: the initial target copy is the first; each target sync adds one.
-        self.snap_flat = self.flat.detach()[:, None].repeat(1, K, 1)
+        self.snap_flat = self.flat[:, None].repeat(1, K, 1)
         self.snap_count = torch.ones(E, dtype=torch.long, device=device)
         self.grad_steps = torch.zeros(E, dtype=torch.long, device=device)
         self.opt = StackedAdam([self.flat], cfg.lr)
         self.replay = Replay(cfg, E, obs_dim, device)
         self.generator = torch.Generator(device=self.device).manual_seed(_seed_state(seeds))
         self.n_actions = n_actions
+        # Seeds per chunk of an update: on a CPU a chunk's activations (K + 1 nets on s', one on s) fit in
+        # the core's cache; a GPU takes all seeds at once. Chunking changes no result, only the speed.
+        self.chunk = E if self.device.type == "cuda" else max(1, CHUNK_NETS // (K + 1))
 
     @property
     def online(self) -> list[torch.Tensor]:
@@ -106,8 +114,8 @@ class Learner:
         K = self.cfg.avg_k
         snaps = self.snap_flat if rows is None else self.snap_flat[rows]
         count = self.snap_count if rows is None else self.snap_count[rows]
-        x = next_obs[:, None].expand(E, K, B, D).reshape(E * K, B, D)
-        q = q_values(unflatten(snaps.view(E * K, -1), self.sizes), x).view(E, K, B, -1)
+        x1 = with_ones(next_obs)[:, None].expand(E, K, B, D + 1).reshape(E * K, B, D + 1)
+        q = forward(snaps.reshape(E * K, -1), self.sizes, x1).view(E, K, B, -1)
         q = q.gather(3, next_action[:, None, :, None].expand(E, K, B, 1))[..., 0]
         n_valid = count.clamp_max(K)
         weight = (torch.arange(K, device=self.device)[None, :] < n_valid[:, None]) / n_valid[:, None]
@@ -116,39 +124,50 @@ class Learner:
     @torch.no_grad()
     def target(self, batch: dict[str, torch.Tensor], rows=None) -> torch.Tensor:
         """Double-Q: y = R + discount · Q̂(s', argmax_a Q_online(s', a)), discount = γ^m (1 − terminated)."""
-        online = unflatten(self.flat if rows is None else self.flat[rows], self.sizes)
-        next_action = q_values(online, batch["next_obs"]).argmax(-1)
+        online = self.flat if rows is None else self.flat[rows]
+        next_action = forward(online, self.sizes, with_ones(batch["next_obs"])).argmax(-1)
         return batch["reward"] + batch["discount"] * self.averaged_target(
             batch["next_obs"], next_action, rows
         )
 
     # --- learning ------------------------------------------------------------------------------------
+    @torch.no_grad()
     def learn(self, active: torch.Tensor, batch: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
         """One gradient step for the seeds in `active` [E] bool; returns their losses [E] (0 elsewhere).
 
         The loss is Σ_e MSE_e over the active seeds, so each seed's gradient is its own batch-mean MSE's.
-        `batch` ([E, B, ...], for tests) replaces sampling from replay.
+        `batch` ([E, B, ...], for tests) replaces sampling from replay. The seeds are taken `self.chunk` at a
+        time (target, loss and gradient), then one Adam step updates all of them.
         """
         rows = None if bool(active.all()) else torch.nonzero(active).flatten()
         if batch is None:
             batch = self.replay.sample(self.generator, rows)
         elif rows is not None:
             batch = {k: v[rows] for k, v in batch.items()}
-        online = unflatten(self.flat if rows is None else self.flat[rows], self.sizes)
-        q = q_values(online, batch["obs"]).gather(2, batch["action"][..., None])[..., 0]
-        td2 = (q - self.target(batch, rows)) ** 2
+        n = batch["obs"].shape[0]
+        td2, grads = [], []
+        for lo in range(0, n, self.chunk):
+            part = slice(lo, lo + self.chunk)
+            seeds = part if rows is None else rows[part]
+            chunk = {k: v[part] for k, v in batch.items()}
+            y = self.target(chunk, seeds)
+            td2_part, grad = td_loss_grad(
+                self.flat[seeds], self.sizes, with_ones(chunk["obs"]), chunk["action"], y
+            )
+            td2.append(td2_part)
+            grads.append(grad)
+        td2 = torch.cat(td2)
         per_seed = td2.mean(1)
         if not bool(torch.isfinite(per_seed).all()):
             bad = torch.nonzero(~torch.isfinite(per_seed)).flatten()
             bad = (bad if rows is None else rows[bad]).tolist()
             raise TrainingDiverged(f"loss is NaN or inf for seed index(es) {bad}")
-        (grad,) = torch.autograd.grad(per_seed.sum(), [self.flat])
-        self.opt.step([grad], active)
+        self.opt.step([torch.cat(grads)], active)
         self.grad_steps += active.long()
         self._sync(active & (self.grad_steps % self.cfg.target_sync == 0))
-        self.replay.observe_td(batch, td2.detach(), rows)
+        self.replay.observe_td(batch, td2, rows)
         loss = torch.zeros(len(active), device=self.device)
-        loss[active] = per_seed.detach()
+        loss[active] = per_seed
         return loss
 
     @torch.no_grad()
@@ -157,15 +176,15 @@ class Learner:
         e = torch.nonzero(due).flatten()
         if len(e) == 0:
             return
-        self.snap_flat[e, self.snap_count[e] % self.cfg.avg_k] = self.flat.detach()[e]
+        self.snap_flat[e, self.snap_count[e] % self.cfg.avg_k] = self.flat[e]
         self.snap_count[e] += 1
 
     def weights(self) -> list[torch.Tensor]:
-        return unflatten(self.flat.detach().clone(), self.sizes)
+        return unflatten(self.flat.clone(), self.sizes)
 
     def state_dict(self) -> dict:
         return {
-            "online": self.flat.detach(),
+            "online": self.flat,
             "snapshots": self.snap_flat,
             "snap_count": self.snap_count,
             "grad_steps": self.grad_steps,
@@ -175,9 +194,8 @@ class Learner:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        with torch.no_grad():
-            self.flat.copy_(state["online"])
-            self.snap_flat.copy_(state["snapshots"])
+        self.flat.copy_(state["online"])
+        self.snap_flat.copy_(state["snapshots"])
         self.snap_count.copy_(state["snap_count"])
         self.grad_steps.copy_(state["grad_steps"])
         self.opt.load_state_dict(state["opt"])

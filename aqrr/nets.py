@@ -62,6 +62,59 @@ def q_values(params: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
     return x
 
 
+def with_ones(x: torch.Tensor) -> torch.Tensor:
+    """x [..., in] with a constant 1 appended, the input that `forward` and `td_loss_grad` take."""
+    return torch.cat([x, x.new_ones(*x.shape[:-1], 1)], dim=-1)
+
+
+def _first_layer(flat: torch.Tensor, sizes: tuple[int, ...]) -> torch.Tensor:
+    """W0 and b0 as one [n, in + 1, out] view: flat stores b0 right after W0, i.e. as W0's extra last row, so
+    a ones-extended input applies the first layer and its bias in one matmul."""
+    return flat[:, : (sizes[0] + 1) * sizes[1]].view(-1, sizes[0] + 1, sizes[1])
+
+
+@torch.no_grad()
+def forward(flat: torch.Tensor, sizes: tuple[int, ...], x1: torch.Tensor) -> torch.Tensor:
+    """Q [n, B, A] of the nets flat [n, P] for ones-extended inputs x1 [n, B, in + 1] (see `with_ones`).
+
+    q_values without autograd and with bias and ReLU applied in place on each layer's fresh output. Callers
+    pass a few seeds at a time so that the activations stay in cache: at E = 100, allocating and streaming
+    whole [E·K, B, 64] tensors was most of an update's time."""
+    params = unflatten(flat, sizes)
+    h = torch.bmm(x1, _first_layer(flat, sizes))
+    for i in range(1, len(params) // 2):
+        h = torch.bmm(h.relu_(), params[2 * i]).add_(params[2 * i + 1])
+    return h
+
+
+def td_loss_grad(
+    flat: torch.Tensor, sizes: tuple[int, ...], x1: torch.Tensor, action: torch.Tensor, y: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Squared TD errors (Q(x, a) − y)² [n, B] and the gradient [n, P] of Σ_n mean_B of them, per net, for
+    ones-extended inputs x1 [n, B, in + 1].
+
+    The MLP's backward written out (batched matmuls and ReLU masks): autograd gives the same, but its graph
+    bookkeeping was most of a small update's cost. Checked against autograd in tests/test_learner.py.
+    """
+    params = unflatten(flat, sizes)
+    n_layers = len(params) // 2
+    acts = [x1]  # each layer's input; post-ReLU, so that act > 0 is also the ReLU's mask
+    h = torch.bmm(x1, _first_layer(flat, sizes))
+    for i in range(1, n_layers):
+        acts.append(h.relu_())
+        h = torch.bmm(h, params[2 * i]).add_(params[2 * i + 1])
+    index = action[..., None]
+    err = h.gather(2, index)[..., 0] - y
+    d = torch.zeros_like(h).scatter_(2, index, (err * (2.0 / err.shape[1]))[..., None])
+    grads = []
+    for i in reversed(range(1, n_layers)):
+        grads[:0] = [torch.bmm(acts[i].transpose(1, 2), d), d.sum(1, keepdim=True)]
+        # ReLU's backward as autograd computes it: one fused kernel, ~20x faster here than masked_fill_.
+        d = torch.ops.aten.threshold_backward(torch.bmm(d, params[2 * i].transpose(1, 2)), acts[i], 0)
+    grads.insert(0, torch.bmm(x1.transpose(1, 2), d))  # W0's gradient with b0's as its last row
+    return err * err, flatten(grads)
+
+
 def flops_per_forward(sizes: tuple[int, ...], rows: int) -> int:
     """Multiply-adds ×2 of one forward pass over `rows` inputs (bias adds and ReLU not counted)."""
     return 2 * rows * sum(a * b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
@@ -83,17 +136,25 @@ class StackedAdam:
 
     @torch.no_grad()
     def step(self, grads: list[torch.Tensor], active: torch.Tensor) -> None:
+        """One step for the seeds in `active` [E] bool; `grads` hold only theirs, [n_active, ...] in order."""
         self.steps += active.to(self.steps.dtype)
-        t = self.steps.clamp(min=1)
-        bc1 = (1 - self.b1**t).to(self.params[0].dtype)
-        bc2_sqrt = (1 - self.b2**t).sqrt().to(self.params[0].dtype)
+        rows = None if bool(active.all()) else torch.nonzero(active).flatten()
+        t = self.steps if rows is None else self.steps[rows]
+        dtype = self.params[0].dtype
+        step_size = (self.lr / (1 - self.b1**t)).to(dtype)
+        bc2_sqrt = (1 - self.b2**t).sqrt().to(dtype)
         for p, g, m, v in zip(self.params, grads, self.m, self.v, strict=True):
             shape = (-1,) + (1,) * (p.dim() - 1)
-            on = active.view(shape)
-            m.copy_(torch.where(on, m * self.b1 + g * (1 - self.b1), m))
-            v.copy_(torch.where(on, v * self.b2 + g * g * (1 - self.b2), v))
-            denom = v.sqrt() / bc2_sqrt.view(shape) + self.eps
-            p.copy_(torch.where(on, p - (self.lr / bc1.view(shape)) * m / denom, p))
+            # All seeds on (the usual case): in place. Otherwise update copies of the active rows, put back.
+            pa, ma, va = (p, m, v) if rows is None else (p[rows], m[rows], v[rows])
+            ma.mul_(self.b1).add_(g, alpha=1 - self.b1)
+            va.mul_(self.b2).addcmul_(g, g, value=1 - self.b2)
+            denom = (va.sqrt() / bc2_sqrt.view(shape)).add_(self.eps)
+            pa.sub_((ma * step_size.view(shape)).div_(denom))
+            if rows is not None:
+                p.index_copy_(0, rows, pa)
+                m.index_copy_(0, rows, ma)
+                v.index_copy_(0, rows, va)
 
     def state_dict(self) -> dict:
         return {"m": self.m, "v": self.v, "steps": self.steps}

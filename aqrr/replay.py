@@ -155,7 +155,12 @@ class Ring:
 
     def gather(self, slots: torch.Tensor, rows=None) -> dict[str, torch.Tensor]:
         seeds = torch.arange(slots.shape[0], device=slots.device) if rows is None else rows
-        return {name: store[seeds[:, None], slots] for name, store in self.data.items()}
+        # One flat index into [E·C, ...] per field: index_select is much cheaper than 2-D advanced indexing.
+        flat = (seeds[:, None] * self.capacity + slots).view(-1)
+        return {
+            name: store.view(-1, *store.shape[2:]).index_select(0, flat).view(*slots.shape, *store.shape[2:])
+            for name, store in self.data.items()
+        }
 
     def state_dict(self) -> dict:
         return {"data": self.data, "ptr": self.ptr, "size": self.size}

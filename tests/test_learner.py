@@ -8,7 +8,7 @@ import torch
 
 from aqrr.config import PRESETS, Config
 from aqrr.learner import Learner, train
-from aqrr.nets import StackedAdam, init_params, q_values
+from aqrr.nets import StackedAdam, flatten, forward, init_params, q_values, td_loss_grad, unflatten, with_ones
 
 
 def constant_net(learner_params, values):
@@ -115,7 +115,8 @@ def test_stacked_adam_matches_torch_adam_per_seed_with_masks():
     ]  # seeds start and pause at different times
     for mask in masks:
         grads = [torch.randn_like(p) for p in params]
-        adam.step(grads, torch.tensor(mask, dtype=torch.bool))
+        on = torch.tensor(mask, dtype=torch.bool)
+        adam.step([g[on] for g in grads], on)  # the active seeds' gradients only
         for e in range(E):
             if mask[e]:
                 for r, g in zip(refs[e], grads, strict=True):
@@ -182,6 +183,41 @@ def test_masked_seed_stays_frozen():
     for p, b in zip(learner.online, before, strict=True):
         assert torch.equal(p[1], b[1])
     assert learner.grad_steps.tolist() == [1, 0]
+
+
+def test_hand_written_backward_matches_autograd():
+    sizes = (3, 8, 8, 4)
+    flat = flatten(init_params([0, 1, 2], sizes)).requires_grad_()
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.randn(3, 16, 3, generator=g), torch.randn(3, 16, generator=g)
+    action = torch.randint(0, 4, (3, 16), generator=g)
+    q = q_values(unflatten(flat, sizes), x).gather(2, action[..., None])[..., 0]
+    assert (q_values(unflatten(flat, sizes)[:2], x)[..., :8] <= 0).any()  # some ReLUs are off
+    ((q - y) ** 2).mean(1).sum().backward()
+    td2, grad = td_loss_grad(flat.detach(), sizes, with_ones(x), action, y)
+    assert torch.allclose(td2, ((q - y) ** 2).detach(), atol=1e-6)
+    assert torch.allclose(grad, flat.grad, atol=1e-6)
+    fast = forward(flat.detach(), sizes, with_ones(x))
+    assert torch.allclose(fast, q_values(unflatten(flat, sizes), x), atol=1e-6)
+
+
+def test_chunking_seeds_changes_no_result():
+    """An update taken a few seeds at a time equals the whole batch at once, bit for bit."""
+    cfg = Config(hidden=(8, 8), avg_k=3, target_sync=2, batch_size=4, buffer_size=16, learning_starts=1)
+    whole, chunked = Learner(cfg, [0, 1, 2, 3, 4], 3, 2), Learner(cfg, [0, 1, 2, 3, 4], 3, 2)
+    whole.chunk, chunked.chunk = 5, 2
+    g = torch.Generator().manual_seed(1)
+    for mask in [[1, 1, 1, 1, 1], [1, 0, 1, 1, 0], [1, 1, 1, 1, 1]] * 2:
+        batch = {
+            "obs": torch.randn(5, 4, 3, generator=g),
+            "action": torch.randint(0, 2, (5, 4), generator=g),
+            "reward": torch.randn(5, 4, generator=g),
+            "next_obs": torch.randn(5, 4, 3, generator=g),
+            "discount": torch.rand(5, 4, generator=g),
+        }
+        active = torch.tensor(mask, dtype=torch.bool)
+        assert torch.equal(whole.learn(active, batch), chunked.learn(active, batch))
+    assert torch.equal(whole.flat, chunked.flat) and torch.equal(whole.snap_flat, chunked.snap_flat)
 
 
 def test_q_values_shapes():
