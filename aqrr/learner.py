@@ -139,14 +139,17 @@ class Learner:
         `batch` ([E, B, ...], for tests) replaces sampling from replay. The seeds are taken `self.chunk` at a
         time (target, loss and gradient), then one Adam step updates all of them.
         """
-        rows = None if bool(active.all()) else torch.nonzero(active).flatten()
+        n_on, E = int(active.sum()), len(active)
+        # Seeds sitting this step out are usually a few on a reset step: computing them too and discarding
+        # their update costs less than copying the others out. Many (finished, or not yet started) are left
+        # out of the computation altogether.
+        rows = None if 4 * n_on >= 3 * E else torch.nonzero(active).flatten()
         if batch is None:
             batch = self.replay.sample(self.generator, rows)
         elif rows is not None:
             batch = {k: v[rows] for k, v in batch.items()}
-        n = batch["obs"].shape[0]
         td2, grads = [], []
-        for lo in range(0, n, self.chunk):
+        for lo in range(0, batch["obs"].shape[0], self.chunk):
             part = slice(lo, lo + self.chunk)
             seeds = part if rows is None else rows[part]
             chunk = {k: v[part] for k, v in batch.items()}
@@ -157,6 +160,9 @@ class Learner:
             td2.append(td2_part)
             grads.append(grad)
         td2 = torch.cat(td2)
+        if rows is None and n_on < E:  # from here on, only the active seeds' results
+            rows = torch.nonzero(active).flatten()
+            batch, td2 = {k: v[rows] for k, v in batch.items()}, td2[rows]
         per_seed = td2.mean(1)
         if not bool(torch.isfinite(per_seed).all()):
             bad = torch.nonzero(~torch.isfinite(per_seed)).flatten()
@@ -166,7 +172,7 @@ class Learner:
         self.grad_steps += active.long()
         self._sync(active & (self.grad_steps % self.cfg.target_sync == 0))
         self.replay.observe_td(batch, td2, rows)
-        loss = torch.zeros(len(active), device=self.device)
+        loss = torch.zeros(E, device=self.device)
         loss[active] = per_seed
         return loss
 

@@ -136,25 +136,48 @@ class StackedAdam:
 
     @torch.no_grad()
     def step(self, grads: list[torch.Tensor], active: torch.Tensor) -> None:
-        """One step for the seeds in `active` [E] bool; `grads` hold only theirs, [n_active, ...] in order."""
+        """One step for the seeds in `active` [E] bool. `grads` are either [E, ...] for all seeds (the rows
+        of inactive seeds are ignored) or [n_active, ...] for the active seeds only, in seed order."""
+        E = len(active)
         self.steps += active.to(self.steps.dtype)
-        rows = None if bool(active.all()) else torch.nonzero(active).flatten()
-        t = self.steps if rows is None else self.steps[rows]
-        dtype = self.params[0].dtype
+        on = torch.nonzero(active).flatten()
+        off = torch.nonzero(~active).flatten()
+        if 4 * len(off) <= E:
+            # Few seeds frozen (the usual case): update every row in place, then put the frozen rows back,
+            # which is cheaper than gathering and scattering the active ones.
+            if grads[0].shape[0] != E:
+                grads = [
+                    g.new_zeros(p.shape).index_copy_(0, on, g)
+                    for p, g in zip(self.params, grads, strict=True)
+                ]
+            frozen = [(p[off], m[off], v[off]) for p, m, v in zip(self.params, self.m, self.v, strict=True)]
+            self._update(self.params, self.m, self.v, grads, self.steps.clamp(min=1))
+            for (fp, fm, fv), p, m, v in zip(frozen, self.params, self.m, self.v, strict=True):
+                p.index_copy_(0, off, fp)
+                m.index_copy_(0, off, fm)
+                v.index_copy_(0, off, fv)
+            return
+        if grads[0].shape[0] != len(on):
+            grads = [g[on] for g in grads]
+        rows = [[t[on] for t in ts] for ts in (self.params, self.m, self.v)]
+        self._update(*rows, grads, self.steps[on])
+        for ts, sub in zip((self.params, self.m, self.v), rows, strict=True):
+            for t, s in zip(ts, sub, strict=True):
+                t.index_copy_(0, on, s)
+
+    def _update(self, params, ms, vs, grads, t: torch.Tensor) -> None:
+        """Adam in place on stacked rows whose step counts are t [rows] (float64)."""
+        dtype = params[0].dtype
         step_size = (self.lr / (1 - self.b1**t)).to(dtype)
         bc2_sqrt = (1 - self.b2**t).sqrt().to(dtype)
-        for p, g, m, v in zip(self.params, grads, self.m, self.v, strict=True):
+        for p, g, m, v in zip(params, grads, ms, vs, strict=True):
             shape = (-1,) + (1,) * (p.dim() - 1)
-            # All seeds on (the usual case): in place. Otherwise update copies of the active rows, put back.
-            pa, ma, va = (p, m, v) if rows is None else (p[rows], m[rows], v[rows])
-            ma.mul_(self.b1).add_(g, alpha=1 - self.b1)
-            va.mul_(self.b2).addcmul_(g, g, value=1 - self.b2)
-            denom = (va.sqrt() / bc2_sqrt.view(shape)).add_(self.eps)
-            pa.sub_((ma * step_size.view(shape)).div_(denom))
-            if rows is not None:
-                p.index_copy_(0, rows, pa)
-                m.index_copy_(0, rows, ma)
-                v.index_copy_(0, rows, va)
+            m.mul_(self.b1).add_(g, alpha=1 - self.b1)
+            v.mul_(self.b2).addcmul_(g, g, value=1 - self.b2)
+            # + 1e-30: sqrt is ~15x slower on exact zeros here (never-touched weights have v = 0). It changes
+            # no update: above v ~ 1e-23 it is lost to rounding, and v = 0 comes with m = 0.
+            denom = v.add(1e-30).sqrt_().div_(bc2_sqrt.view(shape)).add_(self.eps)
+            p.sub_((m * step_size.view(shape)).div_(denom))
 
     def state_dict(self) -> dict:
         return {"m": self.m, "v": self.v, "steps": self.steps}

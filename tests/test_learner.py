@@ -99,24 +99,25 @@ def test_target_sync_every_c_steps_fills_snapshots_in_turn():
     assert torch.equal(learner.snap_flat[0, 0], learner.flat[0].detach())  # step 6 overwrote the oldest
 
 
-def test_stacked_adam_matches_torch_adam_per_seed_with_masks():
+@pytest.mark.parametrize("compact_grads", [False, True])
+def test_stacked_adam_matches_torch_adam_per_seed_with_masks(compact_grads):
     torch.manual_seed(0)
-    E = 3
+    E = 8
     params = [torch.randn(E, 4, 2), torch.randn(E, 1, 2)]
     refs = [[p[e].clone().requires_grad_() for p in params] for e in range(E)]
     opts = [torch.optim.Adam(r, lr=0.01) for r in refs]
     adam = StackedAdam(params, lr=0.01)
     masks = [
-        [1, 1, 0],
-        [1, 0, 0],
-        [1, 1, 1],
-        [0, 1, 1],
-        [1, 1, 1],
+        [1, 1, 0, 1, 1, 1, 1, 1],  # one seed out: every row updated in place, the frozen one put back
+        [1, 0, 0, 0, 0, 1, 0, 0],  # most out: only the active rows are updated
+        [1, 1, 1, 1, 1, 1, 1, 1],
+        [0, 1, 1, 1, 1, 1, 1, 0],
+        [1, 1, 1, 1, 0, 0, 0, 1],
     ]  # seeds start and pause at different times
     for mask in masks:
         grads = [torch.randn_like(p) for p in params]
         on = torch.tensor(mask, dtype=torch.bool)
-        adam.step([g[on] for g in grads], on)  # the active seeds' gradients only
+        adam.step([g[on] for g in grads] if compact_grads else grads, on)
         for e in range(E):
             if mask[e]:
                 for r, g in zip(refs[e], grads, strict=True):
@@ -139,18 +140,27 @@ def test_batched_learning_equals_separate_learners(selection):
         learning_starts=1,
         selection=selection,
     )
-    seeds = [3, 4, 5]
+    seeds = [3, 4, 5, 6, 7]
     together = Learner(cfg, seeds, obs_dim=3, n_actions=2)
+    together.chunk = 2
     alone = [Learner(cfg, [s], obs_dim=3, n_actions=2) for s in seeds]
     g = torch.Generator().manual_seed(0)
-    masks = [[1, 1, 1], [1, 0, 1], [0, 1, 0], [1, 1, 1], [0, 0, 1], [1, 1, 1]]
+    # One seed out: all computed, its update discarded. Most out: the active ones computed alone.
+    masks = [
+        [1, 1, 1, 1, 1],
+        [1, 0, 1, 1, 1],
+        [0, 1, 0, 0, 1],
+        [1, 1, 1, 1, 1],
+        [0, 0, 1, 0, 0],
+        [1, 1, 1, 0, 1],
+    ]
     for mask in masks:
         batch = {
-            "obs": torch.randn(3, 4, 3, generator=g),
-            "action": torch.randint(0, 2, (3, 4), generator=g),
-            "reward": torch.randn(3, 4, generator=g),
-            "next_obs": torch.randn(3, 4, 3, generator=g),
-            "discount": torch.rand(3, 4, generator=g),
+            "obs": torch.randn(5, 4, 3, generator=g),
+            "action": torch.randint(0, 2, (5, 4), generator=g),
+            "reward": torch.randn(5, 4, generator=g),
+            "next_obs": torch.randn(5, 4, 3, generator=g),
+            "discount": torch.rand(5, 4, generator=g),
         }
         active = torch.tensor(mask, dtype=torch.bool)
         loss = together.learn(active, batch)
@@ -207,7 +217,7 @@ def test_chunking_seeds_changes_no_result():
     whole, chunked = Learner(cfg, [0, 1, 2, 3, 4], 3, 2), Learner(cfg, [0, 1, 2, 3, 4], 3, 2)
     whole.chunk, chunked.chunk = 5, 2
     g = torch.Generator().manual_seed(1)
-    for mask in [[1, 1, 1, 1, 1], [1, 0, 1, 1, 0], [1, 1, 1, 1, 1]] * 2:
+    for mask in [[1, 1, 1, 1, 1], [1, 0, 1, 1, 0], [1, 1, 1, 1, 1], [1, 1, 0, 1, 1]] * 2:
         batch = {
             "obs": torch.randn(5, 4, 3, generator=g),
             "action": torch.randint(0, 2, (5, 4), generator=g),
