@@ -64,66 +64,97 @@ OBS_FIELDS = (
 OBS_DIM = len(OBS_FIELDS)
 
 _TURNS = np.radians(ACTION_TURNS_DEG)
+_TURN_REWARDS = np.where(np.arange(len(ACTION_TURNS_DEG)) != STRAIGHT, REWARD_TURN, 0.0)
 _RAYS = np.radians(RAY_ANGLES_DEG)
 _RAY_COS = np.cos(_RAYS)[:, None]
 _RAY_SIN = np.sin(_RAYS)[:, None]
+# Per-feature factors that normalise float64 features [OBS_DIM, N] in metres (bearings are already unitless).
+_OBS_SCALE = np.array([1.0 / RAY_RANGE] * 5 + [1.0 / DIAGONAL, 1.0, 1.0] + [1.0 / WORLD_SIZE] * 2)[:, None]
+_HALF = 0.5 * WORLD_SIZE
 
 
-def observation(rays, goal_distance, bearing_cos, bearing_sin, x, y) -> np.ndarray:
-    """Normalise and pack the features (metres; rays [5, N]) into the [N, OBS_DIM] float32 layout of
-    OBS_FIELDS. The clip only absorbs rounding: every feature lies in [-1, 1] by construction."""
-    obs = np.empty((len(x), OBS_DIM), dtype=np.float32)
-    np.multiply(np.minimum(rays, RAY_RANGE), 1.0 / RAY_RANGE, out=obs[:, 0:5].T)
-    np.multiply(goal_distance, 1.0 / DIAGONAL, out=obs[:, 5])
-    obs[:, 6] = bearing_cos
-    obs[:, 7] = bearing_sin
-    np.multiply(x, 1.0 / WORLD_SIZE, out=obs[:, 8])
-    np.multiply(y, 1.0 / WORLD_SIZE, out=obs[:, 9])
-    return np.clip(obs, -1.0, 1.0, out=obs)
+def observation(features: np.ndarray) -> np.ndarray:
+    """Normalise and pack features [OBS_DIM, N] in OBS_FIELDS order (rays and goal distance in metres,
+    bearing cos and sin, position in metres; float64, overwritten) into the [N, OBS_DIM] float32 layout.
+    The clip only absorbs rounding: every feature lies in [-1, 1] by construction."""
+    np.minimum(features[0:5], RAY_RANGE, out=features[0:5])
+    obs = np.empty((features.shape[1], OBS_DIM), dtype=np.float32)
+    np.multiply(features, _OBS_SCALE, out=obs.T)  # computed in float64, rounded once to float32
+    np.maximum(obs, -1.0, out=obs)  # np.clip(obs, -1, 1, out=obs) without its Python-level overhead
+    return np.minimum(obs, 1.0, out=obs)
 
 
 def _observation_space() -> spaces.Box:
     return spaces.Box(-1.0, 1.0, (OBS_DIM,), dtype=np.float32)
 
 
+# Rows of ``_Core.table`` [_ROWS, N] (one column per sub-env). The first _MAP_ROWS are what a reset writes:
+# the padded obstacles as [3, MAX_OBSTACLES, N] (x, y, r), then the state an episode starts from. The rest
+# follow from those (obstacle constants, cos and sin of the heading, distance to the goal) and are recomputed
+# after each reset for all sub-envs at once.
+_M = MAX_OBSTACLES
+_X, _Y, _GOAL_X, _GOAL_Y, _START_X, _START_Y, _HEADING, _STEPS, _COUNT = range(3 * _M, 3 * _M + 9)
+_MAP_ROWS = _COUNT + 1
+_R2, _REACH2 = _MAP_ROWS, _MAP_ROWS + _M  # [M] each: r^2 and (r + robot radius)^2
+_COS, _SIN, _DIST = range(_REACH2 + _M, _REACH2 + _M + 3)
+_ROWS = _DIST + 1
+
+
 class _Core:
     """State and dynamics of N independent sub-envs as arrays.
 
-    Obstacle arrays are [MAX_OBSTACLES, N] (obstacle-major) so that the per-obstacle work broadcasts along
-    the contiguous env axis and reductions over obstacles are plain element-wise minima.
+    All float state lives in ``table`` (rows above; the attributes set in ``_bind`` are named views of it), so
+    that a reset is one column write per new episode. Obstacle arrays are [MAX_OBSTACLES, N] (obstacle-major)
+    so that the per-obstacle work broadcasts along the contiguous env axis and reductions over obstacles are
+    element-wise; x and y are stacked on a leading axis ([2, ...]) so that one numpy call does both. At
+    N = 100 a numpy call costs more than its arithmetic, so the step is written to make few calls.
     """
 
     def __init__(self, num_envs: int, scenario: str, max_episode_steps: int, collision_terminates: bool):
-        n, m = num_envs, MAX_OBSTACLES
+        n = num_envs
         self.n = n
         self.scenario = scenario
         self.max_episode_steps = int(max_episode_steps)
         self.collision_terminates = bool(collision_terminates)
         self.rngs: list[np.random.Generator | None] = [None] * n
-        self.x = np.zeros(n)
-        self.y = np.zeros(n)
-        self.heading = np.zeros(n)
-        self.ch = np.ones(n)  # cos and sin of the heading, shared by the move and the rays
-        self.sh = np.zeros(n)
-        self.start = np.zeros((n, 2))
-        self.goal = np.zeros((n, 2))
-        self.ox = np.full((m, n), PAD_ROW[0])
-        self.oy = np.full((m, n), PAD_ROW[1])
-        self.orad = np.zeros((m, n))
-        self.orad2 = np.zeros((m, n))  # r^2
-        self.hit_r2 = np.zeros((m, n))  # (r + robot radius)^2
-        self.counts = np.zeros(n, dtype=np.int64)
+        self.table = np.zeros((_ROWS, n))
+        self.table[:_M], self.table[_M : 2 * _M] = PAD_ROW[0], PAD_ROW[1]
+        self.table[_COS] = 1.0
         self.map_seeds = np.full(n, -1, dtype=np.int64)
-        self.dist = np.zeros(n)  # distance to goal now
-        self.steps = np.zeros(n, dtype=np.int64)
         self.needs_reset = np.zeros(n, dtype=bool)
+        self._bind()
+
+    def _bind(self) -> None:
+        """Named views of ``table`` and scratch buffers (made again after unpickling: pickle copies views)."""
+        t, n, k = self.table, self.n, len(_RAYS)
+        self.centres, self.orad = t[: 2 * _M].reshape(2, _M, n), t[2 * _M : 3 * _M]  # [2, M, N], [M, N]
+        self.orad2, self.reach2 = t[_R2 : _R2 + _M], t[_REACH2 : _REACH2 + _M]
+        self.pos, self.goal, self.start = t[_X : _Y + 1], t[_GOAL_X : _GOAL_Y + 1], t[_START_X : _START_Y + 1]
+        self.heading, self.cs, self.dist, self.steps = t[_HEADING], t[_COS : _SIN + 1], t[_DIST], t[_STEPS]
+        self._ray_work = np.empty((2, _M, k, n))  # for circle_ray_hits
+        # cos and sin of the ray angles, spread to [2, K, N] so that rotating the heading needs no broadcast
+        self._ray_cos = np.broadcast_to(_RAY_COS, (2, k, n)).copy()
+        self._ray_sin = np.broadcast_to(_RAY_SIN, (2, k, n)).copy()
+
+    # What pickling keeps; _bind() makes the rest.
+    _STATE = ("n", "scenario", "max_episode_steps", "collision_terminates", "rngs", "map_seeds")
+    _STATE += ("needs_reset",)
+
+    def __getstate__(self):
+        return {k: self.__dict__[k] for k in (*self._STATE, "table")}
+
+    def __setstate__(self, state):
+        if "table" not in state:  # pickled before the table layout (an older training checkpoint)
+            state = {**{k: state[k] for k in self._STATE}, "table": _table_from_arrays(state)}
+        self.__dict__.update(state)
+        self._bind()
 
     # --- reset -------------------------------------------------------------------------------------------
     def reset(self, idx, map_seeds=None, maps=None) -> None:
         """Start new episodes in sub-envs ``idx``. For ``idx[j]``: ``maps[j]`` (a Map) is used as given,
         else ``map_seeds[j]`` (>= 0) forces a random map, else the seed is drawn from the sub-env's own
         generator. ``fixed`` ignores seeds; ``map_seeds`` reads -1 for the fixed and for given maps."""
-        obstacles, state, seeds = [], [], []
+        columns, seeds = [], []
         for j, i in enumerate(idx):
             forced = None if map_seeds is None else map_seeds[j]
             m = None if maps is None else maps[j]
@@ -133,89 +164,91 @@ class _Core:
                 seed = int(self.rngs[i].integers(0, 2**31))
             else:
                 seed = int(forced)
-            rows, map_state = _map_record(m if m is not None else make_map(self.scenario, seed))
-            obstacles.append(rows)
-            state.append(map_state)
+            columns.append(_map_column(m if m is not None else make_map(self.scenario, seed)))
             seeds.append(seed)
-        obstacles = np.array(obstacles).transpose(2, 1, 0)  # [3, M, k]
-        state = np.array(state).T
-        self.ox[:, idx], self.oy[:, idx], self.orad[:, idx] = obstacles
-        self.orad2[:, idx] = obstacles[2] ** 2
-        self.hit_r2[:, idx] = (obstacles[2] + ROBOT_RADIUS) ** 2
-        self.start[idx] = state[0:2].T
-        self.goal[idx] = state[2:4].T
-        self.x[idx], self.y[idx] = state[0], state[1]
-        self.heading[idx] = state[4]
-        self.ch[idx], self.sh[idx] = np.cos(state[4]), np.sin(state[4])
-        self.counts[idx] = state[5]
-        self.map_seeds[idx] = seeds
-        self.dist[idx] = np.hypot(state[2] - state[0], state[3] - state[1])
-        self.steps[idx] = 0
-        self.needs_reset[idx] = False
+        # Column by column: for the few envs of an autoreset this beats fancy indexing.
+        for i, column, seed in zip(idx, columns, seeds, strict=True):
+            self.table[:_MAP_ROWS, i] = column
+            self.map_seeds[i] = seed
+            self.needs_reset[i] = False
+        # The derived rows, for every sub-env at once: the others get again what they already hold.
+        np.multiply(self.orad, self.orad, out=self.orad2)
+        np.add(self.orad, ROBOT_RADIUS, out=self.reach2)
+        np.multiply(self.reach2, self.reach2, out=self.reach2)
+        np.cos(self.heading, out=self.cs[0])
+        np.sin(self.heading, out=self.cs[1])
+        g = self.goal - self.pos
+        np.hypot(g[0], g[1], out=self.dist)
 
     # --- sensing -----------------------------------------------------------------------------------------
     def sense(self):
         """Observation [N, OBS_DIM] and clearance [N] at the current state."""
-        ch, sh = self.ch, self.sh
-        ux = ch * _RAY_COS - sh * _RAY_SIN  # heading rotated by each ray angle: [K, N]
-        uy = sh * _RAY_COS + ch * _RAY_SIN
-        fx = self.x - self.ox
-        fy = self.y - self.oy
-        d2 = fx * fx + fy * fy
-        rays = circle_ray_hits(fx, fy, d2 - self.orad2, ux, uy)
-        rays = np.fmin(rays, wall_ray_hits(self.x, self.y, ux, uy))  # fmin: a NaN (no circle) gives way
-        clearance = (np.sqrt(d2) - self.orad).min(axis=0) - ROBOT_RADIUS
-        gx = self.goal[:, 0] - self.x
-        gy = self.goal[:, 1] - self.y
-        with np.errstate(invalid="ignore", divide="ignore"):
-            inv = 1.0 / self.dist
-        bcos = (gx * ch + gy * sh) * inv
-        bsin = (ch * gy - sh * gx) * inv
-        at_goal = self.dist == 0.0
-        if at_goal.any():
-            bcos[at_goal], bsin[at_goal] = 1.0, 0.0
-        return observation(rays, self.dist, bcos, bsin, self.x, self.y), clearance
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return self._sense()
+
+    def _sense(self):
+        n, p, cs, dist = self.n, self.pos, self.cs, self.dist
+        features = np.empty((OBS_DIM, n))
+        # Ray directions [2, K, N]: the heading (ch, sh) rotated by each ray angle.
+        u = np.empty((2, len(_RAYS), n))
+        np.copyto(u, cs[:, None, :])
+        c, s = u * self._ray_cos, u * self._ray_sin  # (ch cos, sh cos), (ch sin, sh sin)
+        np.subtract(c[0], s[1], out=u[0])
+        np.add(c[1], s[0], out=u[1])
+        f = p[:, None, :] - self.centres  # [2, M, N]
+        d2 = f * f
+        d2 = np.add(d2[0], d2[1], out=d2[0])
+        rays = circle_ray_hits(f, d2 - self.orad2, u, self._ray_work)
+        np.fmin(rays, wall_ray_hits(p, u), out=features[0:5])  # fmin: a NaN (no circle) gives way
+        gap = np.sqrt(d2, out=d2)
+        gap -= self.orad
+        clearance = np.minimum.reduce(gap, axis=0)
+        clearance -= ROBOT_RADIUS
+        features[5] = dist
+        g = self.goal - p
+        gc, cg = g * cs, cs * g[::-1]  # (gx ch, gy sh), (ch gy, sh gx)
+        bearing = features[6:8]
+        np.add(gc[0], gc[1], out=bearing[0])
+        np.subtract(cg[0], cg[1], out=bearing[1])
+        bearing *= 1.0 / dist
+        if np.count_nonzero(dist) < n:  # at the goal the bearing is undefined: read it as straight ahead
+            at_goal = dist == 0.0
+            bearing[0, at_goal], bearing[1, at_goal] = 1.0, 0.0
+        features[8:10] = p
+        return observation(features), clearance
 
     # --- step --------------------------------------------------------------------------------------------
     def step(self, actions):
         actions = np.asarray(actions).reshape(self.n)
-        if actions.min() < 0 or actions.max() >= len(_TURNS):
+        if np.minimum.reduce(actions) < 0 or np.maximum.reduce(actions) >= len(_TURNS):
             raise ValueError(f"actions must lie in 0..{len(_TURNS) - 1}, got {actions}")
         auto = self.needs_reset.copy()  # reset() clears needs_reset in place
-
-        heading = np.remainder(self.heading + _TURNS[actions] + math.pi, 2.0 * math.pi) - math.pi
-        ch, sh = np.cos(heading), np.sin(heading)
-        vx = STEP_LENGTH * ch
-        vy = STEP_LENGTH * sh
-        x1 = self.x + vx
-        y1 = self.y + vy
-        collision = swept_circle_hits(self.x, self.y, vx, vy, self.ox, self.oy, self.hit_r2)
-        # Leaving [r, 25 - r]^2; the square is convex, so the end point decides.
-        half = 0.5 * WORLD_SIZE
-        collision |= np.maximum(np.abs(x1 - half), np.abs(y1 - half)) > half - ROBOT_RADIUS
-
-        self.heading, self.ch, self.sh = heading, ch, sh
-        self.x = np.where(collision, self.x, x1)
-        self.y = np.where(collision, self.y, y1)
-        d_prev = self.dist
-        self.dist = np.hypot(self.goal[:, 0] - self.x, self.goal[:, 1] - self.y)
-        self.steps += 1
-
-        if auto.any():
-            self.reset(np.flatnonzero(auto).tolist())
-        obs, clearance = self.sense()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            collision, moved, d_prev = self._move(actions)
+            if np.count_nonzero(auto):
+                self.reset(np.flatnonzero(auto).tolist())
+            obs, clearance = self._sense()
 
         live = ~auto
-        success = (self.dist <= GOAL_RADIUS) & ~collision & live
+        success = self.dist <= GOAL_RADIUS
+        success &= moved
+        success &= live
         collision &= live
-        near = (clearance < NEAR_DISTANCE) & live
-        r_progress = (REWARD_PROGRESS_SCALE / DIAGONAL) * (d_prev - self.dist) * live
-        r_turn = np.where((actions != STRAIGHT) & live, REWARD_TURN, 0.0)
+        near = clearance < NEAR_DISTANCE
+        near &= live
+        r_progress = np.subtract(d_prev, self.dist, out=d_prev)
+        r_progress *= REWARD_PROGRESS_SCALE / DIAGONAL
+        r_progress *= live
+        r_turn = _TURN_REWARDS[actions]
+        np.copyto(r_turn, 0.0, where=auto)
         r_near = np.where(near, REWARD_NEAR, 0.0)
         r_terminal = REWARD_GOAL * success + REWARD_COLLISION * collision
-        reward = r_progress + r_turn + r_near + r_terminal
-        terminated = success | (collision & self.collision_terminates)
-        truncated = (self.steps >= self.max_episode_steps) & live
+        reward = r_progress + r_turn
+        reward += r_near
+        reward += r_terminal
+        terminated = success | collision if self.collision_terminates else success.copy()
+        truncated = self.steps >= self.max_episode_steps
+        truncated &= live
         self.needs_reset = terminated | truncated
         info = {
             "reward_progress": r_progress,
@@ -231,28 +264,75 @@ class _Core:
         }
         return obs, reward, terminated, truncated, info
 
+    def _move(self, actions):
+        """Turn, then move unless the swept disc collides. Returns the collision flags, their negation and
+        the distance to the goal before the move."""
+        heading, p = self.heading, self.pos
+        heading += _TURNS[actions]
+        heading += math.pi
+        np.remainder(heading, 2.0 * math.pi, out=heading)
+        heading -= math.pi
+        np.cos(heading, out=self.cs[0])
+        np.sin(heading, out=self.cs[1])
+        v = STEP_LENGTH * self.cs
+        end = p + v
+        collision = swept_circle_hits(p, v, self.centres, self.reach2)
+        # Leaving [r, 25 - r]^2; the square is convex, so the end point decides.
+        off = np.abs(end - _HALF)
+        collision |= np.maximum(off[0], off[1]) > _HALF - ROBOT_RADIUS
+        moved = ~collision
+        np.copyto(p, end, where=moved)
+        d_prev = self.dist.copy()
+        g = self.goal - p
+        np.hypot(g[0], g[1], out=self.dist)
+        self.steps += 1
+        return collision, moved, d_prev
+
     # --- views -------------------------------------------------------------------------------------------
     @property
     def obstacles(self) -> np.ndarray:
         """[N, MAX_OBSTACLES, 3], padded with PAD_ROW."""
-        return np.stack([self.ox.T, self.oy.T, self.orad.T], axis=-1)
+        return np.stack([self.centres[0].T, self.centres[1].T, self.orad.T], axis=-1)
 
     @property
     def positions(self) -> np.ndarray:
-        p = np.empty((self.n, 2))
-        p[:, 0], p[:, 1] = self.x, self.y
-        return p
+        return self.pos.T.copy()
+
+    @property
+    def counts(self) -> np.ndarray:
+        return self.table[_COUNT].astype(np.int64)
+
+
+def _table_from_arrays(old: dict) -> np.ndarray:
+    """The table of a _Core pickled when its state was one array per quantity."""
+    t = np.empty((_ROWS, old["n"]))
+    t[:_M], t[_M : 2 * _M], t[2 * _M : 3 * _M] = old["ox"], old["oy"], old["orad"]
+    t[_R2 : _R2 + _M], t[_REACH2 : _REACH2 + _M] = old["orad2"], old["hit_r2"]
+    t[_X], t[_Y], t[_HEADING], t[_COS], t[_SIN] = old["x"], old["y"], old["heading"], old["ch"], old["sh"]
+    t[_GOAL_X : _GOAL_Y + 1], t[_START_X : _START_Y + 1] = old["goal"].T, old["start"].T
+    t[_DIST], t[_STEPS], t[_COUNT] = old["dist"], old["steps"], old["counts"]
+    return t
+
+
+# A map's column of the table's first _MAP_ROWS rows before its obstacles go in: padding rows, zeros.
+_EMPTY_COLUMN = np.zeros(_MAP_ROWS)
+_EMPTY_COLUMN[: 3 * _M].reshape(3, _M)[:] = np.array(PAD_ROW)[:, None]
 
 
 @functools.lru_cache(maxsize=1024)  # keyed by Map identity: the fixed map and re-used evaluation maps
-def _map_record(m: scenarios.Map):
-    """A map as padded obstacle rows and (start x, start y, goal x, goal y, heading, obstacle count)."""
-    circles = np.asarray(m.obstacles, dtype=float).reshape(-1, 3).tolist()
+def _map_column(m: scenarios.Map) -> np.ndarray:
+    """A map as the first _MAP_ROWS rows of its sub-env's column of ``_Core.table`` (read-only)."""
+    circles = np.asarray(m.obstacles, dtype=float).reshape(-1, 3)
     k = len(circles)
-    if k > MAX_OBSTACLES:
+    if k > _M:
         raise ValueError(f"a map may hold at most {MAX_OBSTACLES} obstacles, got {k}")
-    (sx, sy), (gx, gy) = map(float, m.start), map(float, m.goal)
-    return circles + [PAD_ROW] * (MAX_OBSTACLES - k), (sx, sy, gx, gy, float(m.heading), k)
+    column = _EMPTY_COLUMN.copy()
+    column[: 3 * _M].reshape(3, _M)[:, :k] = circles.T
+    column[_X : _Y + 1] = column[_START_X : _START_Y + 1] = m.start
+    column[_GOAL_X : _GOAL_Y + 1] = m.goal
+    column[_HEADING], column[_COUNT] = m.heading, k
+    column.setflags(write=False)
+    return column
 
 
 def _check_kwargs(scenario, max_episode_steps, render_mode, modes):
@@ -321,15 +401,15 @@ class PathPlanningEnv(gymnasium.Env):
 
     @property
     def start(self) -> np.ndarray:
-        return self._core.start[0].copy()
+        return self._core.start[:, 0].copy()
 
     @property
     def goal(self) -> np.ndarray:
-        return self._core.goal[0].copy()
+        return self._core.goal[:, 0].copy()
 
     @property
     def position(self) -> np.ndarray:
-        return self._core.positions[0]
+        return self._core.pos[:, 0].copy()
 
     @property
     def heading(self) -> float:
@@ -399,9 +479,9 @@ class PathPlanningVectorEnv(VectorEnv):
             return None
         from aqrr.plotting import render_rgb
 
-        c = self._core
+        c, counts = self._core, self._core.counts
         return tuple(
-            render_rgb(self.obstacles[i, : c.counts[i]], c.start[i], c.goal[i], c.positions[i], c.heading[i])
+            render_rgb(self.obstacles[i, : counts[i]], c.start[:, i], c.goal[:, i], c.pos[:, i], c.heading[i])
             for i in range(self.num_envs)
         )
 
@@ -415,11 +495,11 @@ class PathPlanningVectorEnv(VectorEnv):
 
     @property
     def starts(self) -> np.ndarray:
-        return self._core.start.copy()
+        return self._core.start.T.copy()
 
     @property
     def goals(self) -> np.ndarray:
-        return self._core.goal.copy()
+        return self._core.goal.T.copy()
 
     @property
     def obstacles(self) -> np.ndarray:
@@ -427,7 +507,7 @@ class PathPlanningVectorEnv(VectorEnv):
 
     @property
     def obstacle_counts(self) -> np.ndarray:
-        return self._core.counts.copy()
+        return self._core.counts
 
     @property
     def map_seeds(self) -> np.ndarray:

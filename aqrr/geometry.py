@@ -29,47 +29,52 @@ WORLD_SIZE = 25.0
 TWO_PI = 2.0 * math.pi
 
 
-def circle_ray_hits(fx, fy, cc, ux, uy):
-    """Distance along rays to the nearest circle, in the env's [M, N] (obstacle-major) layout.
+# The batched kernels below work in the env's obstacle-major layout: per-env values are [N], per-obstacle
+# values [M, N] and per-ray values [K, N], with x and y stacked on a leading axis of 2 so that one numpy call
+# does both. They compute with NaN and inf on purpose: call them inside np.errstate(divide="ignore",
+# invalid="ignore") (the env does that once per step; ``ray_cast`` and ``swept_collision`` do it here).
 
-    fx, fy [M, N]: ray origin minus circle centre; cc [M, N]: |f|^2 - r^2; ux, uy [K, N]: unit directions.
+
+def circle_ray_hits(f, cc, u, work=None):
+    """Distance along rays to the nearest circle.
+
+    f [2, M, N]: ray origin minus circle centre; cc [M, N]: |f|^2 - r^2; u [2, K, N]: unit directions;
+    work: optional [2, M, K, N] float64 scratch (the env keeps one rather than allocate it every step).
     Returns [K, N]: the distance, NaN where no circle is hit, 0 for an origin inside a circle.
     """
-    b = fx[:, None, :] * ux
-    b += fy[:, None, :] * uy
+    fu = np.multiply(f[:, :, None, :], u[:, None, :, :], out=work)  # [2, M, K, N]
+    b = np.add(fu[0], fu[1], out=fu[0])  # f . u for every circle and ray
     # The near root -b - sqrt(b^2 - cc) lies ahead of an outside origin exactly when b < 0. Clamping b to
     # 0 turns every other case into a negative discriminant, whose NaN root fmax then skips.
     np.minimum(b, 0.0, out=b)
-    disc = b * b
+    disc = np.multiply(b, b, out=fu[1])
     disc -= cc[:, None, :]
-    with np.errstate(invalid="ignore"):
-        b += np.sqrt(disc, out=disc)
-    t = -np.fmax.reduce(b, axis=0)
-    inside = (cc < 0.0).any(axis=0)
-    if inside.any():
-        t[:, inside] = 0.0
+    b += np.sqrt(disc, out=disc)
+    t = np.fmax.reduce(b, axis=0)
+    np.negative(t, out=t)
+    if np.fmin.reduce(cc, axis=None) < 0.0:  # an origin inside a circle (rare: test all at once first)
+        t[:, (cc < 0.0).any(axis=0)] = 0.0
     return t
 
 
-def wall_ray_hits(x, y, ux, uy, size=WORLD_SIZE):
-    """Distance along rays from origins x, y [N] in directions ux, uy [K, N] to the square's walls: [K, N]."""
-    with np.errstate(divide="ignore"):
-        tx = np.where(ux > 0.0, size - x, x) / np.abs(ux)
-        ty = np.where(uy > 0.0, size - y, y) / np.abs(uy)
-    return np.maximum(np.minimum(tx, ty), 0.0)
+def wall_ray_hits(p, u, size=WORLD_SIZE):
+    """Distance along rays from origins p [2, N] in directions u [2, K, N] to the square's walls: [K, N]."""
+    t = np.where(u > 0.0, (size - p)[:, None, :], p[:, None, :])  # to the wall ahead, per axis
+    t /= np.abs(u)
+    return np.maximum(np.minimum(t[0], t[1]), 0.0)
 
 
 def ray_cast(origins, angles, obstacles, size=WORLD_SIZE, max_range=np.inf):
     """Ray lengths [N, K] from origins [N, 2] at absolute angles [N, K] (radians) to the first circle of
     obstacles [N, M, 3] or wall, capped at ``max_range``. An origin inside a circle reads 0."""
-    origins = np.asarray(origins, dtype=float)
+    p = np.asarray(origins, dtype=float).T
     angles = np.asarray(angles, dtype=float).T
     obstacles = np.asarray(obstacles, dtype=float).transpose(2, 1, 0)  # [3, M, N]
-    x, y = origins[:, 0], origins[:, 1]
-    ux, uy = np.cos(angles), np.sin(angles)
-    fx, fy = x - obstacles[0], y - obstacles[1]
-    t = circle_ray_hits(fx, fy, fx * fx + fy * fy - obstacles[2] ** 2, ux, uy)
-    t = np.fmin(t, wall_ray_hits(x, y, ux, uy, size))
+    u = np.stack([np.cos(angles), np.sin(angles)])
+    f = p[:, None, :] - obstacles[:2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = circle_ray_hits(f, f[0] * f[0] + f[1] * f[1] - obstacles[2] ** 2, u)
+        t = np.fmin(t, wall_ray_hits(p, u, size))
     return np.minimum(t, max_range).T
 
 
@@ -86,23 +91,21 @@ def segment_circle_distance(p0, p1, centres):
     return np.sqrt(np.einsum("smi,smi->sm", d, d))
 
 
-def swept_circle_hits(x, y, vx, vy, ox, oy, reach2):
-    """Does the move (x, y) -> (x + vx, y + vy) ([N]) pass closer than sqrt(reach2) to a centre (ox, oy)?
+def swept_circle_hits(p, v, c, reach2):
+    """Does the move p -> p + v ([2, N]) pass closer than sqrt(reach2) ([M, N]) to a centre c ([2, M, N])?
 
-    [M, N] (obstacle-major) layout like ``circle_ray_hits``; reach2 = (r + robot radius)^2. Returns [N].
-    The closest point of the whole segment is used, so a move can never tunnel through an obstacle.
+    reach2 = (r + robot radius)^2. Returns [N]. The closest point of the whole segment is used, so a move can
+    never tunnel through an obstacle.
     """
-    wx = ox - x
-    wy = oy - y
-    vv = vx * vx + vy * vy
-    s = wx * vx
-    s += wy * vy
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s /= vv
+    w = c - p[:, None, :]
+    vv = v * v
+    s = w * v[:, None, :]
+    s = np.add(s[0], s[1], out=s[0])
+    s /= vv[0] + vv[1]
     np.minimum(np.maximum(s, 0.0, out=s), 1.0, out=s)  # a zero-length move (NaN) falls back to its start
-    wx -= s * vx
-    wy -= s * vy
-    return (wx * wx + wy * wy < reach2).any(axis=0)
+    w -= s * v[:, None, :]
+    w *= w
+    return (np.add(w[0], w[1], out=w[0]) < reach2).any(axis=0)
 
 
 def swept_collision(p0, p1, obstacles, radius, size=WORLD_SIZE):
@@ -110,9 +113,9 @@ def swept_collision(p0, p1, obstacles, radius, size=WORLD_SIZE):
     [N, M, 3] or leave the square? Touching exactly is not a collision. The square is convex, so its test
     needs only the two end points."""
     p0, p1 = np.asarray(p0, dtype=float), np.asarray(p1, dtype=float)
-    ox, oy, r = np.asarray(obstacles, dtype=float).transpose(2, 1, 0)
-    v = p1 - p0
-    hit = swept_circle_hits(p0[:, 0], p0[:, 1], v[:, 0], v[:, 1], ox, oy, (r + radius) ** 2)
+    obstacles = np.asarray(obstacles, dtype=float).transpose(2, 1, 0)  # [3, M, N]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hit = swept_circle_hits(p0.T, (p1 - p0).T, obstacles[:2], (obstacles[2] + radius) ** 2)
     ends = np.stack([p0, p1], axis=1)
     out = ((ends < radius) | (ends > size - radius)).any(axis=(1, 2))
     return hit | out

@@ -81,19 +81,41 @@ def make_map(scenario: str, map_seed: int | None = None) -> Map:
 # Map generation works on a handful of circles, where plain Python beats numpy's per-call overhead.
 
 
-def _place_circles(rng: np.random.Generator, n: int, batch: int = 24) -> list[tuple[float, float, float]]:
+class _Uniforms:
+    """The generator's uniform draws, served in blocks from one buffer: ``take(n)`` returns exactly what
+    ``rng.random(n).tolist()`` would (a generator's doubles form one stream however they are split into
+    calls), at the cost of one numpy call per map instead of one per block."""
+
+    __slots__ = ("rng", "buf", "pos")
+
+    def __init__(self, rng: np.random.Generator, first: int):
+        self.rng, self.buf, self.pos = rng, rng.random(first).tolist(), 0
+
+    def take(self, n: int) -> list[float]:
+        pos, end = self.pos, self.pos + n
+        if end > len(self.buf):
+            self.buf = self.buf[pos:] + self.rng.random(max(n, 64)).tolist()
+            pos, end = 0, n
+        self.pos = end
+        return self.buf[pos:end]
+
+
+def _place_circles(u: _Uniforms, n: int, batch: int = 24) -> list[tuple[float, float, float]]:
     """Greedy sequential placement: each uniform candidate is kept when it keeps MIN_GAP to every circle
-    kept before it; the range of its centre keeps MIN_GAP to the side walls."""
+    kept before it; the range of its centre keeps MIN_GAP to the side walls. Candidates come in batches of
+    ``batch`` (radius, x, y) triples; the rest of the batch is dropped once ``n`` circles are placed."""
     (r0, r1), (y0, y1) = RADIUS_RANGE, CENTRE_Y_RANGE
+    dr, dy, hypot = r1 - r0, y1 - y0, math.hypot  # locals: this loop is most of a map's cost
     kept: list[tuple[float, float, float]] = []
     for _ in range(1000):
-        for ur, ux, uy in rng.random((batch, 3)).tolist():
-            r = r0 + (r1 - r0) * ur
+        draws = u.take(3 * batch)
+        for j in range(0, 3 * batch, 3):
+            r = r0 + dr * draws[j]
             margin = r + MIN_GAP
-            x = margin + ux * (WORLD_SIZE - 2.0 * margin)
-            y = y0 + (y1 - y0) * uy
+            x = margin + draws[j + 1] * (WORLD_SIZE - 2.0 * margin)
+            y = y0 + dy * draws[j + 2]
             for a, b, c in kept:
-                if math.hypot(x - a, y - b) < margin + c:
+                if hypot(x - a, y - b) < margin + c:
                     break
             else:
                 kept.append((x, y, r))
@@ -102,15 +124,18 @@ def _place_circles(rng: np.random.Generator, n: int, batch: int = 24) -> list[tu
     raise RuntimeError("could not place the obstacles")  # pragma: no cover
 
 
-def _place_point(rng: np.random.Generator, region, circles, batch: int = 8) -> tuple[float, float]:
-    """First uniform draw in ``region`` that keeps POINT_CLEARANCE to every obstacle edge."""
+def _place_point(u: _Uniforms, region, circles, batch: int = 8) -> tuple[float, float]:
+    """First uniform draw in ``region`` that keeps POINT_CLEARANCE to every obstacle edge (in batches of
+    ``batch`` (x, y) pairs, like ``_place_circles``)."""
     (x0, x1), (y0, y1) = region
+    dx, dy, hypot = x1 - x0, y1 - y0, math.hypot
     for _ in range(1000):
-        for ux, uy in rng.random((batch, 2)).tolist():
-            x = x0 + (x1 - x0) * ux
-            y = y0 + (y1 - y0) * uy
+        draws = u.take(2 * batch)
+        for j in range(0, 2 * batch, 2):
+            x = x0 + dx * draws[j]
+            y = y0 + dy * draws[j + 1]
             for a, b, c in circles:
-                if math.hypot(x - a, y - b) < c + POINT_CLEARANCE:
+                if hypot(x - a, y - b) < c + POINT_CLEARANCE:
                     break
             else:
                 return x, y
@@ -119,18 +144,22 @@ def _place_point(rng: np.random.Generator, region, circles, batch: int = 8) -> t
 
 @functools.lru_cache(maxsize=8192)
 def _random_map(map_seed: int) -> Map:
-    rng = np.random.default_rng(map_seed)
+    rng = np.random.Generator(np.random.PCG64(map_seed))  # = np.random.default_rng(map_seed)
+    # One buffer covers the usual draws: count and heading, one batch of circles, one each for start and goal.
+    u = _Uniforms(rng, 2 + 3 * 24 + 2 * 8 + 2 * 8)
     lo, hi = N_OBSTACLES
     while True:
-        u_count, u_heading = rng.random(2).tolist()  # one draw for both: scalar draws cost microseconds
-        circles = _place_circles(rng, lo + int(u_count * (hi - lo + 1)))
-        start = _place_point(rng, START_REGION, circles)
-        goal = _place_point(rng, GOAL_REGION, circles)
+        u_count, u_heading = u.take(2)
+        circles = _place_circles(u, lo + int(u_count * (hi - lo + 1)))
+        start = _place_point(u, START_REGION, circles)
+        goal = _place_point(u, GOAL_REGION, circles)
         heading = math.pi * (2.0 * u_heading - 1.0)
         # Accept only maps where the robot can reach the goal (the oracle's existence answer).
         if path_exists(start, goal, circles, clearance=ROBOT_RADIUS):
-            points = _frozen((start, goal))
-            return Map(_frozen(circles), points[0], points[1], heading)
+            # One read-only array holds the circles, the start and the goal (views of it).
+            k = 3 * len(circles)
+            values = _frozen([v for circle in circles for v in circle] + [*start, *goal])
+            return Map(values[:k].reshape(-1, 3), values[k : k + 2], values[k + 2 :], heading)
 
 
 def padded_obstacles(obstacles: np.ndarray, rows: int = MAX_OBSTACLES) -> np.ndarray:

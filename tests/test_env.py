@@ -1,6 +1,7 @@
 """The gymnasium env and the native vector env."""
 
 import math
+import pickle
 import warnings
 
 import gymnasium as gym
@@ -346,6 +347,48 @@ def test_truncation_agrees_between_timelimit_and_vector_env():
     short.reset(seed=0)
     flags = [short.step(np.array([0, 0]))[3].tolist() for _ in range(6)]
     assert flags == [[False, False]] * 4 + [[True, True], [False, False]]
+
+
+def _same_outputs(a, b):
+    """Bit for bit (and dtype, shape) equality of nested step/reset outputs."""
+    if isinstance(a, dict):
+        assert list(a) == list(b)
+        for k in a:
+            _same_outputs(a[k], b[k])
+    elif isinstance(a, tuple):
+        for x, y in zip(a, b, strict=True):
+            _same_outputs(x, y)
+    else:
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("scenario", ["fixed", "random"])
+def test_pickled_vector_env_continues_identically(scenario):
+    """Checkpoints pickle the vector env: a copy made mid-run steps (and autoresets) exactly like the
+    original, and its state stays independent of it."""
+    env = E.PathPlanningVectorEnv(num_envs=6, scenario=scenario)
+    env.reset(seed=5)
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        env.step(rng.integers(0, 5, 6))
+    copy = pickle.loads(pickle.dumps(env))
+    for _ in range(80):
+        actions = rng.integers(0, 5, 6)
+        _same_outputs(env.step(actions), copy.step(actions))
+        _same_outputs(env.obstacles, copy.obstacles)
+        _same_outputs(env.map_seeds, copy.map_seeds)
+    copy.step(np.zeros(6, dtype=int))
+    assert not np.array_equal(env.headings, copy.headings)
+
+
+def test_random_maps_of_the_env_have_a_path():
+    """scenarios skips the path check when its placement rules guarantee a path; the check agrees."""
+    env = E.PathPlanningVectorEnv(num_envs=40, scenario="random")
+    env.reset(seed=11)
+    for i in range(40):
+        m = make_map("random", env.map_seeds[i])
+        assert g.path_exists(m.start, m.goal, m.obstacles, clearance=ROBOT_RADIUS)
 
 
 def test_step_output_types():
