@@ -174,8 +174,9 @@ class StackedAdam:
             shape = (-1,) + (1,) * (p.dim() - 1)
             m.mul_(self.b1).add_(g, alpha=1 - self.b1)
             v.mul_(self.b2).addcmul_(g, g, value=1 - self.b2)
-            # + 1e-30: sqrt is ~15x slower on exact zeros here (never-touched weights have v = 0). It changes
-            # no update: above v ~ 1e-23 it is lost to rounding, and v = 0 comes with m = 0.
+            # + 1e-30: sqrt is ~15x slower on exact zeros here (weights that never got a gradient have v = 0).
+            # Above v ~ 2e-23 it is lost to rounding; below, eps = 1e-8 dominates the denominator, so no
+            # update moves by more than ~1e-7 of itself.
             denom = v.add(1e-30).sqrt_().div_(bc2_sqrt.view(shape)).add_(self.eps)
             p.sub_((m * step_size.view(shape)).div_(denom))
 
