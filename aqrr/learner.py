@@ -104,9 +104,8 @@ class Learner:
         return action.cpu().numpy(), q.max(1).values.cpu().numpy()
 
     # --- the target ----------------------------------------------------------------------------------
-    # `rows` selects the seeds taking part (a long tensor of seed indices, or None for all): seeds that do not
-    # learn this step are left out of the matmuls altogether rather than masked, which matters once many
-    # seeds have finished and a few slow ones are still running.
+    # `rows` selects the seeds taking part: a long tensor of seed indices, a slice (one chunk of `learn`), or
+    # None for all; the batch holds those seeds' rows, in that order.
     @torch.no_grad()
     def averaged_target(self, next_obs: torch.Tensor, next_action: torch.Tensor, rows=None) -> torch.Tensor:
         """Q̂(s', a') averaged over each seed's valid snapshots (Formula 5); K = 1 is the plain target net."""
