@@ -1,8 +1,9 @@
 """The learner is not tied to the path-planning env: `ddqn` solves CartPole-v1 through gymnasium.make_vec.
 
 The budget (documented in docs/learner.md): 4 seeds x 500 episodes, ε decaying over 250 episodes, γ = 0.99
-(the paper's 0.6 is for path planning), target sync every 250 gradient steps, a 50k buffer; everything else
-is the `ddqn` preset. About 0.5 M env steps in all; several minutes on this 2-core machine, hence `slow`.
+(the paper's 0.6 is for path planning), Adam lr 5e-4, target sync every 250 gradient steps, a 50k buffer;
+everything else is the `ddqn` preset. About 0.4 M env steps in all; several minutes on this 2-core
+machine, hence `slow`.
 """
 
 import gymnasium as gym
@@ -15,7 +16,7 @@ from aqrr.learner import train
 from aqrr.nets import q_values
 
 CARTPOLE = preset("ddqn").replace(
-    gamma=0.99, episodes=500, eps_decay_episodes=250, target_sync=250, max_episode_steps=500,
+    gamma=0.99, lr=5e-4, episodes=500, eps_decay_episodes=250, target_sync=250, max_episode_steps=500,
     learning_starts=1000, buffer_size=50_000,
 )  # fmt: skip
 
