@@ -144,8 +144,6 @@ class _Core:
         return {k: self.__dict__[k] for k in (*self._STATE, "table")}
 
     def __setstate__(self, state):
-        if "table" not in state:  # pickled before the table layout (an older training checkpoint)
-            state = {**{k: state[k] for k in self._STATE}, "table": _table_from_arrays(state)}
         self.__dict__.update(state)
         self._bind()
 
@@ -301,17 +299,6 @@ class _Core:
     @property
     def counts(self) -> np.ndarray:
         return self.table[_COUNT].astype(np.int64)
-
-
-def _table_from_arrays(old: dict) -> np.ndarray:
-    """The table of a _Core pickled when its state was one array per quantity."""
-    t = np.empty((_ROWS, old["n"]))
-    t[:_M], t[_M : 2 * _M], t[2 * _M : 3 * _M] = old["ox"], old["oy"], old["orad"]
-    t[_R2 : _R2 + _M], t[_REACH2 : _REACH2 + _M] = old["orad2"], old["hit_r2"]
-    t[_X], t[_Y], t[_HEADING], t[_COS], t[_SIN] = old["x"], old["y"], old["heading"], old["ch"], old["sh"]
-    t[_GOAL_X : _GOAL_Y + 1], t[_START_X : _START_Y + 1] = old["goal"].T, old["start"].T
-    t[_DIST], t[_STEPS], t[_COUNT] = old["dist"], old["steps"], old["counts"]
-    return t
 
 
 # A map's column of the table's first _MAP_ROWS rows before its obstacles go in: padding rows, zeros.

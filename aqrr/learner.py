@@ -44,9 +44,9 @@ EPISODE_COLUMNS = (
 )
 
 
-CHUNK_NETS = (
-    128  # networks evaluated per chunk on a CPU; tuned by timing learn() at E = 100 (docs/learner.md)
-)
+# Networks evaluated per chunk on a CPU. Timing learn() at E = 100, chunks of 16-33 seeds (aqrr, K + 1 = 6
+# nets each) and of 50 (ddqn, 2 each) were the fastest of those tried; 4 seeds, or all 100, were slower.
+CHUNK_NETS = 128
 
 
 class TrainingDiverged(RuntimeError):

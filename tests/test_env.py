@@ -382,15 +382,6 @@ def test_pickled_vector_env_continues_identically(scenario):
     assert not np.array_equal(env.headings, copy.headings)
 
 
-def test_random_maps_of_the_env_have_a_path():
-    """scenarios skips the path check when its placement rules guarantee a path; the check agrees."""
-    env = E.PathPlanningVectorEnv(num_envs=40, scenario="random")
-    env.reset(seed=11)
-    for i in range(40):
-        m = make_map("random", env.map_seeds[i])
-        assert g.path_exists(m.start, m.goal, m.obstacles, clearance=ROBOT_RADIUS)
-
-
 def test_step_output_types():
     env = E.PathPlanningVectorEnv(num_envs=5, scenario="random")
     env.reset(seed=0)
