@@ -23,7 +23,6 @@ Semantics (see docs/environment.md for the full table):
 
 from __future__ import annotations
 
-import functools
 import math
 
 import gymnasium
@@ -34,7 +33,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from aqrr import scenarios
-from aqrr.geometry import WORLD_SIZE, circle_ray_hits, swept_circle_hits, wall_ray_hits
+from aqrr.geometry import WORLD_SIZE, circle_distance, kernel, swept_hit, wall_distance
 from aqrr.scenarios import MAX_OBSTACLES, PAD_ROW, ROBOT_RADIUS, make_map
 
 ENV_ID = "aqrr/PathPlanning-v0"
@@ -66,8 +65,7 @@ OBS_DIM = len(OBS_FIELDS)
 _TURNS = np.radians(ACTION_TURNS_DEG)
 _TURN_REWARDS = np.where(np.arange(len(ACTION_TURNS_DEG)) != STRAIGHT, REWARD_TURN, 0.0)
 _RAYS = np.radians(RAY_ANGLES_DEG)
-_RAY_COS = np.cos(_RAYS)[:, None]
-_RAY_SIN = np.sin(_RAYS)[:, None]
+_RAY_COS_SIN = np.stack([np.cos(_RAYS), np.sin(_RAYS)])  # [2, K]
 # Per-feature factors that normalise float64 features [OBS_DIM, N] in metres (bearings are already unitless).
 _OBS_SCALE = np.array([1.0 / RAY_RANGE] * 5 + [1.0 / DIAGONAL, 1.0, 1.0] + [1.0 / WORLD_SIZE] * 2)[:, None]
 _HALF = 0.5 * WORLD_SIZE
@@ -104,10 +102,9 @@ class _Core:
     """State and dynamics of N independent sub-envs as arrays.
 
     All float state lives in ``table`` (rows above; the attributes set in ``_bind`` are named views of it), so
-    that a reset is one column write per new episode. Obstacle arrays are [MAX_OBSTACLES, N] (obstacle-major)
-    so that the per-obstacle work broadcasts along the contiguous env axis and reductions over obstacles are
-    element-wise; x and y are stacked on a leading axis ([2, ...]) so that one numpy call does both. At
-    N = 100 a numpy call costs more than its arithmetic, so the step is written to make few calls.
+    that a reset writes one column per new episode. At N = 100 a numpy call costs more than its arithmetic, so
+    the per-sub-env work of a step (move, rays, clearance) and of a reset runs in compiled loops over the
+    table's columns (``_move_kernel``, ``_sense_kernel``, ``_write_map``); the reward stays numpy over [N].
     """
 
     def __init__(self, num_envs: int, scenario: str, max_episode_steps: int, collision_terminates: bool):
@@ -125,16 +122,12 @@ class _Core:
         self._bind()
 
     def _bind(self) -> None:
-        """Named views of ``table`` and scratch buffers (made again after unpickling: pickle copies views)."""
-        t, n, k = self.table, self.n, len(_RAYS)
+        """Named views of ``table`` (made again after unpickling: pickle copies views)."""
+        t, n = self.table, self.n
         self.centres, self.orad = t[: 2 * _M].reshape(2, _M, n), t[2 * _M : 3 * _M]  # [2, M, N], [M, N]
         self.orad2, self.reach2 = t[_R2 : _R2 + _M], t[_REACH2 : _REACH2 + _M]
         self.pos, self.goal, self.start = t[_X : _Y + 1], t[_GOAL_X : _GOAL_Y + 1], t[_START_X : _START_Y + 1]
         self.heading, self.cs, self.dist, self.steps = t[_HEADING], t[_COS : _SIN + 1], t[_DIST], t[_STEPS]
-        self._ray_work = np.empty((2, _M, k, n))  # for circle_ray_hits
-        # cos and sin of the ray angles, spread to [2, K, N] so that rotating the heading needs no broadcast
-        self._ray_cos = np.broadcast_to(_RAY_COS, (2, k, n)).copy()
-        self._ray_sin = np.broadcast_to(_RAY_SIN, (2, k, n)).copy()
 
     # What pickling keeps; _bind() makes the rest.
     _STATE = ("n", "scenario", "max_episode_steps", "collision_terminates", "rngs", "map_seeds")
@@ -152,7 +145,7 @@ class _Core:
         """Start new episodes in sub-envs ``idx``. For ``idx[j]``: ``maps[j]`` (a Map) is used as given,
         else ``map_seeds[j]`` (>= 0) forces a random map, else the seed is drawn from the sub-env's own
         generator. ``fixed`` ignores seeds; ``map_seeds`` reads -1 for the fixed and for given maps."""
-        columns, seeds = [], []
+        chosen = []
         for j, i in enumerate(idx):
             forced = None if map_seeds is None else map_seeds[j]
             m = None if maps is None else maps[j]
@@ -162,57 +155,22 @@ class _Core:
                 seed = int(self.rngs[i].integers(0, 2**31))
             else:
                 seed = int(forced)
-            columns.append(_map_column(m if m is not None else make_map(self.scenario, seed)))
-            seeds.append(seed)
-        # Column by column: for the few envs of an autoreset this beats fancy indexing.
-        for i, column, seed in zip(idx, columns, seeds, strict=True):
-            self.table[:_MAP_ROWS, i] = column
+            m = m if m is not None else make_map(self.scenario, seed)
+            circles = np.asarray(m.obstacles, dtype=float).reshape(-1, 3)
+            if len(circles) > _M:  # checked for every map before any is written
+                raise ValueError(f"a map may hold at most {MAX_OBSTACLES} obstacles, got {len(circles)}")
+            start, goal = np.asarray(m.start, dtype=float), np.asarray(m.goal, dtype=float)
+            chosen.append((i, seed, circles, start, goal, float(m.heading)))
+        for i, seed, circles, start, goal, heading in chosen:
+            _write_map(self.table, i, circles, start, goal, heading)
             self.map_seeds[i] = seed
             self.needs_reset[i] = False
-        # The derived rows, for every sub-env at once: the others get again what they already hold.
-        np.multiply(self.orad, self.orad, out=self.orad2)
-        np.add(self.orad, ROBOT_RADIUS, out=self.reach2)
-        np.multiply(self.reach2, self.reach2, out=self.reach2)
-        np.cos(self.heading, out=self.cs[0])
-        np.sin(self.heading, out=self.cs[1])
-        g = self.goal - self.pos
-        np.hypot(g[0], g[1], out=self.dist)
 
     # --- sensing -----------------------------------------------------------------------------------------
     def sense(self):
         """Observation [N, OBS_DIM] and clearance [N] at the current state."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return self._sense()
-
-    def _sense(self):
-        n, p, cs, dist = self.n, self.pos, self.cs, self.dist
-        features = np.empty((OBS_DIM, n))
-        # Ray directions [2, K, N]: the heading (ch, sh) rotated by each ray angle.
-        u = np.empty((2, len(_RAYS), n))
-        np.copyto(u, cs[:, None, :])
-        c, s = u * self._ray_cos, u * self._ray_sin  # (ch cos, sh cos), (ch sin, sh sin)
-        np.subtract(c[0], s[1], out=u[0])
-        np.add(c[1], s[0], out=u[1])
-        f = p[:, None, :] - self.centres  # [2, M, N]
-        d2 = f * f
-        d2 = np.add(d2[0], d2[1], out=d2[0])
-        rays = circle_ray_hits(f, d2 - self.orad2, u, self._ray_work)
-        np.fmin(rays, wall_ray_hits(p, u), out=features[0:5])  # fmin: a NaN (no circle) gives way
-        gap = np.sqrt(d2, out=d2)
-        gap -= self.orad
-        clearance = np.minimum.reduce(gap, axis=0)
-        clearance -= ROBOT_RADIUS
-        features[5] = dist
-        g = self.goal - p
-        gc, cg = g * cs, cs * g[::-1]  # (gx ch, gy sh), (ch gy, sh gx)
-        bearing = features[6:8]
-        np.add(gc[0], gc[1], out=bearing[0])
-        np.subtract(cg[0], cg[1], out=bearing[1])
-        bearing *= 1.0 / dist
-        if np.count_nonzero(dist) < n:  # at the goal the bearing is undefined: read it as straight ahead
-            at_goal = dist == 0.0
-            bearing[0, at_goal], bearing[1, at_goal] = 1.0, 0.0
-        features[8:10] = p
+        features, clearance = np.empty((OBS_DIM, self.n)), np.empty(self.n)
+        _sense_kernel(self.table, _RAY_COS_SIN, features, clearance)
         return observation(features), clearance
 
     # --- step --------------------------------------------------------------------------------------------
@@ -221,32 +179,18 @@ class _Core:
         if np.minimum.reduce(actions) < 0 or np.maximum.reduce(actions) >= len(_TURNS):
             raise ValueError(f"actions must lie in 0..{len(_TURNS) - 1}, got {actions}")
         auto = self.needs_reset.copy()  # reset() clears needs_reset in place
-        with np.errstate(divide="ignore", invalid="ignore"):
-            collision, moved, d_prev = self._move(actions)
-            if np.count_nonzero(auto):
-                self.reset(np.flatnonzero(auto).tolist())
-            obs, clearance = self._sense()
+        collision, d_prev = self._move(actions)
+        if np.count_nonzero(auto):
+            self.reset(np.flatnonzero(auto).tolist())
+        obs, clearance = self.sense()
 
-        live = ~auto
-        success = self.dist <= GOAL_RADIUS
-        success &= moved
-        success &= live
-        collision &= live
-        near = clearance < NEAR_DISTANCE
-        near &= live
-        r_progress = np.subtract(d_prev, self.dist, out=d_prev)
-        r_progress *= REWARD_PROGRESS_SCALE / DIAGONAL
-        r_progress *= live
-        r_turn = _TURN_REWARDS[actions]
-        np.copyto(r_turn, 0.0, where=auto)
-        r_near = np.where(near, REWARD_NEAR, 0.0)
-        r_terminal = REWARD_GOAL * success + REWARD_COLLISION * collision
-        reward = r_progress + r_turn
-        reward += r_near
-        reward += r_terminal
-        terminated = success | collision if self.collision_terminates else success.copy()
-        truncated = self.steps >= self.max_episode_steps
-        truncated &= live
+        rewards, flags = np.empty((5, self.n)), np.empty((5, self.n), dtype=bool)
+        _reward_kernel(
+            self.table, actions, auto, collision, d_prev, clearance, _TURN_REWARDS,
+            self.collision_terminates, self.max_episode_steps, rewards, flags,
+        )  # fmt: skip
+        r_progress, r_turn, r_near, r_terminal, reward = rewards
+        success, collision, near, terminated, truncated = flags
         self.needs_reset = terminated | truncated
         info = {
             "reward_progress": r_progress,
@@ -263,28 +207,11 @@ class _Core:
         return obs, reward, terminated, truncated, info
 
     def _move(self, actions):
-        """Turn, then move unless the swept disc collides. Returns the collision flags, their negation and
-        the distance to the goal before the move."""
-        heading, p = self.heading, self.pos
-        heading += _TURNS[actions]
-        heading += math.pi
-        np.remainder(heading, 2.0 * math.pi, out=heading)
-        heading -= math.pi
-        np.cos(heading, out=self.cs[0])
-        np.sin(heading, out=self.cs[1])
-        v = STEP_LENGTH * self.cs
-        end = p + v
-        collision = swept_circle_hits(p, v, self.centres, self.reach2)
-        # Leaving [r, 25 - r]^2; the square is convex, so the end point decides.
-        off = np.abs(end - _HALF)
-        collision |= np.maximum(off[0], off[1]) > _HALF - ROBOT_RADIUS
-        moved = ~collision
-        np.copyto(p, end, where=moved)
-        d_prev = self.dist.copy()
-        g = self.goal - p
-        np.hypot(g[0], g[1], out=self.dist)
-        self.steps += 1
-        return collision, moved, d_prev
+        """Turn, then move unless the swept disc collides. Returns the collision flags and the distance to
+        the goal before the move."""
+        collision, d_prev = np.empty(self.n, dtype=bool), np.empty(self.n)
+        _move_kernel(self.table, actions, _TURNS, collision, d_prev)
+        return collision, d_prev
 
     # --- views -------------------------------------------------------------------------------------------
     @property
@@ -301,25 +228,105 @@ class _Core:
         return self.table[_COUNT].astype(np.int64)
 
 
-# A map's column of the table's first _MAP_ROWS rows before its obstacles go in: padding rows, zeros.
-_EMPTY_COLUMN = np.zeros(_MAP_ROWS)
-_EMPTY_COLUMN[: 3 * _M].reshape(3, _M)[:] = np.array(PAD_ROW)[:, None]
+# The step's compiled loops over sub-envs (see aqrr.geometry.kernel), reading and writing ``_Core.table``.
 
 
-@functools.lru_cache(maxsize=1024)  # keyed by Map identity: the fixed map and re-used evaluation maps
-def _map_column(m: scenarios.Map) -> np.ndarray:
-    """A map as the first _MAP_ROWS rows of its sub-env's column of ``_Core.table`` (read-only)."""
-    circles = np.asarray(m.obstacles, dtype=float).reshape(-1, 3)
-    k = len(circles)
-    if k > _M:
-        raise ValueError(f"a map may hold at most {MAX_OBSTACLES} obstacles, got {k}")
-    column = _EMPTY_COLUMN.copy()
-    column[: 3 * _M].reshape(3, _M)[:, :k] = circles.T
-    column[_X : _Y + 1] = column[_START_X : _START_Y + 1] = m.start
-    column[_GOAL_X : _GOAL_Y + 1] = m.goal
-    column[_HEADING], column[_COUNT] = m.heading, k
-    column.setflags(write=False)
-    return column
+@kernel
+def _move_kernel(t, actions, turns, collision, d_prev):
+    """Turn by turns[action] (heading kept in [-pi, pi)), then move STEP_LENGTH unless the swept disc hits an
+    obstacle or the end point leaves [r, 25 - r]^2 (the square is convex, so the end point decides)."""
+    limit = _HALF - ROBOT_RADIUS
+    for i in range(t.shape[1]):
+        h = t[_HEADING, i] + turns[actions[i]]
+        h = np.remainder(h + math.pi, 2.0 * math.pi) - math.pi
+        ch, sh = math.cos(h), math.sin(h)
+        t[_HEADING, i], t[_COS, i], t[_SIN, i] = h, ch, sh
+        px, py = t[_X, i], t[_Y, i]
+        vx, vy = STEP_LENGTH * ch, STEP_LENGTH * sh
+        ex, ey = px + vx, py + vy
+        hit = np.maximum(abs(ex - _HALF), abs(ey - _HALF)) > limit
+        for j in range(_M):
+            hit |= swept_hit(px, py, vx, vy, t[j, i], t[_M + j, i], t[_REACH2 + j, i])
+        collision[i] = hit
+        if not hit:
+            t[_X, i], t[_Y, i] = px, py = ex, ey
+        d_prev[i] = t[_DIST, i]
+        t[_DIST, i] = math.hypot(t[_GOAL_X, i] - px, t[_GOAL_Y, i] - py)
+        t[_STEPS, i] += 1.0
+
+
+@kernel
+def _sense_kernel(t, ray_cos_sin, features, clearance):
+    """Fill features [OBS_DIM, N] in metres (see ``observation``) and clearance [N], the edge-to-edge gap to
+    the nearest obstacle (walls excluded)."""
+    for i in range(t.shape[1]):
+        px, py, ch, sh, dist = t[_X, i], t[_Y, i], t[_COS, i], t[_SIN, i], t[_DIST, i]
+        inside, gap = False, math.inf
+        for j in range(_M):
+            fx, fy = px - t[j, i], py - t[_M + j, i]
+            d2 = fx * fx + fy * fy
+            inside |= d2 - t[_R2 + j, i] < 0.0
+            gap = np.minimum(gap, math.sqrt(d2) - t[2 * _M + j, i])
+        clearance[i] = gap - ROBOT_RADIUS
+        for k in range(ray_cos_sin.shape[1]):
+            # The heading (ch, sh) rotated by the ray's angle.
+            ux = ch * ray_cos_sin[0, k] - sh * ray_cos_sin[1, k]
+            uy = sh * ray_cos_sin[0, k] + ch * ray_cos_sin[1, k]
+            ray = math.nan
+            for j in range(_M):
+                fx, fy = px - t[j, i], py - t[_M + j, i]
+                ray = np.fmin(ray, circle_distance(fx, fy, (fx * fx + fy * fy) - t[_R2 + j, i], ux, uy))
+            # fmin: a NaN (no circle hit) gives way to the wall.
+            features[k, i] = 0.0 if inside else np.fmin(ray, wall_distance(px, py, ux, uy, WORLD_SIZE))
+        features[5, i] = dist
+        gx, gy = t[_GOAL_X, i] - px, t[_GOAL_Y, i] - py
+        if dist == 0.0:  # at the goal the bearing is undefined: read it as straight ahead
+            features[6, i], features[7, i] = 1.0, 0.0
+        else:
+            inv = 1.0 / dist
+            features[6, i], features[7, i] = (gx * ch + gy * sh) * inv, (ch * gy - sh * gx) * inv
+        features[8, i], features[9, i] = px, py
+
+
+@kernel
+def _reward_kernel(t, actions, auto, collision, d_prev, clearance, turn_rewards, terminates, max_steps, r, f):
+    """The step's reward and flags, from the move's collision flags and the goal distance before it.
+
+    Rows of r [5, N]: progress 10 (d_prev - d_now) / diagonal, turn (REWARD_TURN unless straight), near
+    (REWARD_NEAR when the clearance is under NEAR_DISTANCE), terminal (REWARD_GOAL on success,
+    REWARD_COLLISION on a collision), and their sum. Rows of f [5, N]: success, collision, near, terminated,
+    truncated. A sub-env that only autoreset this step (auto) gets zeros and False everywhere.
+    """
+    for i in range(t.shape[1]):
+        live = not auto[i]
+        success = t[_DIST, i] <= GOAL_RADIUS and not collision[i] and live
+        hit = collision[i] and live
+        near = clearance[i] < NEAR_DISTANCE and live
+        progress = (d_prev[i] - t[_DIST, i]) * (REWARD_PROGRESS_SCALE / DIAGONAL) * (1.0 if live else 0.0)
+        turn = turn_rewards[actions[i]] if live else 0.0
+        near_r = REWARD_NEAR if near else 0.0
+        terminal = REWARD_GOAL * (1.0 if success else 0.0) + REWARD_COLLISION * (1.0 if hit else 0.0)
+        r[0, i], r[1, i], r[2, i], r[3, i] = progress, turn, near_r, terminal
+        r[4, i] = progress + turn + near_r + terminal
+        f[0, i], f[1, i], f[2, i] = success, hit, near
+        f[3, i] = success or (hit and terminates)
+        f[4, i] = t[_STEPS, i] >= max_steps and live
+
+
+@kernel
+def _write_map(t, i, circles, start, goal, heading):
+    """Sub-env i's column of the table for a new episode on a map: its circles padded with PAD_ROW to
+    MAX_OBSTACLES, the start state, and the rows that follow from them."""
+    for j in range(_M):
+        x, y, r = (circles[j, 0], circles[j, 1], circles[j, 2]) if j < len(circles) else PAD_ROW
+        t[j, i], t[_M + j, i], t[2 * _M + j, i] = x, y, r
+        reach = r + ROBOT_RADIUS
+        t[_R2 + j, i], t[_REACH2 + j, i] = r * r, reach * reach
+    t[_X, i], t[_Y, i] = t[_START_X, i], t[_START_Y, i] = start[0], start[1]
+    t[_GOAL_X, i], t[_GOAL_Y, i] = goal[0], goal[1]
+    t[_HEADING, i], t[_STEPS, i], t[_COUNT, i] = heading, 0.0, len(circles)
+    t[_COS, i], t[_SIN, i] = math.cos(heading), math.sin(heading)
+    t[_DIST, i] = math.hypot(goal[0] - start[0], goal[1] - start[1])
 
 
 def _check_kwargs(scenario, max_episode_steps, render_mode, modes):

@@ -24,58 +24,79 @@ import heapq
 import math
 
 import numpy as np
+from numba import njit
 
 WORLD_SIZE = 25.0
 TWO_PI = 2.0 * math.pi
 
 
-# The batched kernels below work in the env's obstacle-major layout: per-env values are [N], per-obstacle
-# values [M, N] and per-ray values [K, N], with x and y stacked on a leading axis of 2 so that one numpy call
-# does both. They compute with NaN and inf on purpose: call them inside np.errstate(divide="ignore",
-# invalid="ignore") (the env does that once per step; ``ray_cast`` and ``swept_collision`` do it here).
+# Compiled kernels (numba). At N = 100 a numpy call costs more than its arithmetic, so the env's step is
+# written as loops over sub-envs, obstacles and rays around these scalar functions. error_model="numpy" keeps
+# IEEE semantics (x / 0 = inf, not an exception). Their arithmetic is the operation order of the numpy code
+# they replaced, so results are bit-identical to it (docs/environment.md); no fastmath, so nothing is fused
+# or reordered. cache=True stores the machine code next to the sources.
+kernel = njit(cache=True, error_model="numpy")
 
 
-def circle_ray_hits(f, cc, u, work=None):
-    """Distance along rays to the nearest circle.
-
-    f [2, M, N]: ray origin minus circle centre; cc [M, N]: |f|^2 - r^2; u [2, K, N]: unit directions;
-    work: optional [2, M, K, N] float64 scratch (the env keeps one rather than allocate it every step).
-    Returns [K, N]: the distance, NaN where no circle is hit, 0 for an origin inside a circle.
-    """
-    fu = np.multiply(f[:, :, None, :], u[:, None, :, :], out=work)  # [2, M, K, N]
-    b = np.add(fu[0], fu[1], out=fu[0])  # f . u for every circle and ray
-    # The near root -b - sqrt(b^2 - cc) lies ahead of an outside origin exactly when b < 0. Clamping b to
-    # 0 turns every other case into a negative discriminant, whose NaN root fmax then skips.
-    np.minimum(b, 0.0, out=b)
-    disc = np.multiply(b, b, out=fu[1])
-    disc -= cc[:, None, :]
-    b += np.sqrt(disc, out=disc)
-    t = np.fmax.reduce(b, axis=0)
-    np.negative(t, out=t)
-    if np.fmin.reduce(cc, axis=None) < 0.0:  # an origin inside a circle (rare: test all at once first)
-        t[:, (cc < 0.0).any(axis=0)] = 0.0
-    return t
+@kernel
+def circle_distance(fx, fy, cc, ux, uy):
+    """Distance along the unit ray u to a circle, from an origin at f = origin - centre with cc = |f|^2 - r^2
+    >= 0 (outside): NaN when the ray misses it or it lies behind. (An origin inside reads 0: the caller's
+    test, since it concerns every ray.)"""
+    # The near root -b - sqrt(b^2 - cc) lies ahead of an outside origin exactly when b < 0. Clamping b to 0
+    # turns every other case into a negative discriminant: no hit.
+    b = np.minimum(fx * ux + fy * uy, 0.0)
+    disc = b * b - cc
+    return -(b + math.sqrt(disc)) if disc >= 0.0 else math.nan
 
 
-def wall_ray_hits(p, u, size=WORLD_SIZE):
-    """Distance along rays from origins p [2, N] in directions u [2, K, N] to the square's walls: [K, N]."""
-    t = np.where(u > 0.0, (size - p)[:, None, :], p[:, None, :])  # to the wall ahead, per axis
-    t /= np.abs(u)
-    return np.maximum(np.minimum(t[0], t[1]), 0.0)
+@kernel
+def wall_distance(px, py, ux, uy, size):
+    """Distance along the unit ray u from p inside the square [0, size]^2 to its walls."""
+    tx = ((size - px) if ux > 0.0 else px) / abs(ux)  # to the wall ahead, per axis (inf when parallel)
+    ty = ((size - py) if uy > 0.0 else py) / abs(uy)
+    return np.maximum(np.minimum(tx, ty), 0.0)
+
+
+@kernel
+def swept_hit(px, py, vx, vy, cx, cy, reach2):
+    """Does the move p -> p + v pass closer than sqrt(reach2) to the centre c? reach2 = (r + robot radius)^2.
+    The closest point of the whole segment counts, so a move can never tunnel through an obstacle."""
+    wx, wy = cx - px, cy - py
+    s = (wx * vx + wy * vy) / (vx * vx + vy * vy)
+    s = np.minimum(np.maximum(s, 0.0), 1.0)  # a zero-length move (NaN) hits nothing
+    wx -= s * vx
+    wy -= s * vy
+    return wx * wx + wy * wy < reach2
+
+
+@kernel
+def _ray_cast(p, angles, obstacles, size):
+    n, k_rays = angles.shape
+    out = np.empty((n, k_rays))
+    for i in range(n):
+        px, py = p[i, 0], p[i, 1]
+        inside = False
+        for j in range(obstacles.shape[1]):
+            fx, fy = px - obstacles[i, j, 0], py - obstacles[i, j, 1]
+            inside |= fx * fx + fy * fy - obstacles[i, j, 2] ** 2 < 0.0
+        for k in range(k_rays):
+            ux, uy = math.cos(angles[i, k]), math.sin(angles[i, k])
+            t = math.nan
+            for j in range(obstacles.shape[1]):
+                fx, fy = px - obstacles[i, j, 0], py - obstacles[i, j, 1]
+                t = np.fmin(t, circle_distance(fx, fy, fx * fx + fy * fy - obstacles[i, j, 2] ** 2, ux, uy))
+            out[i, k] = 0.0 if inside else np.fmin(t, wall_distance(px, py, ux, uy, size))
+    return out
 
 
 def ray_cast(origins, angles, obstacles, size=WORLD_SIZE, max_range=np.inf):
     """Ray lengths [N, K] from origins [N, 2] at absolute angles [N, K] (radians) to the first circle of
     obstacles [N, M, 3] or wall, capped at ``max_range``. An origin inside a circle reads 0."""
-    p = np.asarray(origins, dtype=float).T
-    angles = np.asarray(angles, dtype=float).T
-    obstacles = np.asarray(obstacles, dtype=float).transpose(2, 1, 0)  # [3, M, N]
-    u = np.stack([np.cos(angles), np.sin(angles)])
-    f = p[:, None, :] - obstacles[:2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = circle_ray_hits(f, f[0] * f[0] + f[1] * f[1] - obstacles[2] ** 2, u)
-        t = np.fmin(t, wall_ray_hits(p, u, size))
-    return np.minimum(t, max_range).T
+    p = np.ascontiguousarray(origins, dtype=float).reshape(-1, 2)
+    angles = np.ascontiguousarray(angles, dtype=float).reshape(len(p), -1)
+    obstacles = np.ascontiguousarray(obstacles, dtype=float).reshape(len(p), -1, 3)
+    return np.minimum(_ray_cast(p, angles, obstacles, float(size)), max_range)
 
 
 def segment_circle_distance(p0, p1, centres):
@@ -91,34 +112,30 @@ def segment_circle_distance(p0, p1, centres):
     return np.sqrt(np.einsum("smi,smi->sm", d, d))
 
 
-def swept_circle_hits(p, v, c, reach2):
-    """Does the move p -> p + v ([2, N]) pass closer than sqrt(reach2) ([M, N]) to a centre c ([2, M, N])?
-
-    reach2 = (r + robot radius)^2. Returns [N]. The closest point of the whole segment is used, so a move can
-    never tunnel through an obstacle.
-    """
-    w = c - p[:, None, :]
-    vv = v * v
-    s = w * v[:, None, :]
-    s = np.add(s[0], s[1], out=s[0])
-    s /= vv[0] + vv[1]
-    np.minimum(np.maximum(s, 0.0, out=s), 1.0, out=s)  # a zero-length move (NaN) falls back to its start
-    w -= s * v[:, None, :]
-    w *= w
-    return (np.add(w[0], w[1], out=w[0]) < reach2).any(axis=0)
+@kernel
+def _swept_collision(p0, p1, obstacles, radius, size):
+    out = np.empty(len(p0), dtype=np.bool_)
+    for i in range(len(p0)):
+        hit = False
+        for e in (p0[i, 0], p0[i, 1], p1[i, 0], p1[i, 1]):
+            hit |= e < radius or e > size - radius
+        vx, vy = p1[i, 0] - p0[i, 0], p1[i, 1] - p0[i, 1]
+        for j in range(obstacles.shape[1]):
+            reach2 = (obstacles[i, j, 2] + radius) ** 2
+            hit |= swept_hit(p0[i, 0], p0[i, 1], vx, vy, obstacles[i, j, 0], obstacles[i, j, 1], reach2)
+        out[i] = hit
+    return out
 
 
 def swept_collision(p0, p1, obstacles, radius, size=WORLD_SIZE):
     """Does a disc of ``radius`` moving straight from p0 to p1 ([N, 2]) overlap a circle of obstacles
     [N, M, 3] or leave the square? Touching exactly is not a collision. The square is convex, so its test
     needs only the two end points."""
-    p0, p1 = np.asarray(p0, dtype=float), np.asarray(p1, dtype=float)
-    obstacles = np.asarray(obstacles, dtype=float).transpose(2, 1, 0)  # [3, M, N]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        hit = swept_circle_hits(p0.T, (p1 - p0).T, obstacles[:2], (obstacles[2] + radius) ** 2)
-    ends = np.stack([p0, p1], axis=1)
-    out = ((ends < radius) | (ends > size - radius)).any(axis=(1, 2))
-    return hit | out
+    p0 = np.ascontiguousarray(p0, dtype=float).reshape(-1, 2)
+    p1 = np.ascontiguousarray(p1, dtype=float).reshape(-1, 2)
+    obstacles = np.broadcast_to(np.asarray(obstacles, dtype=float), (len(p0), *np.shape(obstacles)[-2:]))
+    obstacles = np.ascontiguousarray(obstacles)
+    return _swept_collision(p0, p1, obstacles, float(radius), float(size))
 
 
 def clearance(points, obstacles, radius):
@@ -316,29 +333,48 @@ def shortest_path(start, goal, obstacles, clearance=0.0, size=WORLD_SIZE, arc_st
     return dist[1], waypoints
 
 
+@kernel
+def _existence_shortcut(start, goal, obstacles, clearance, lo, hi):
+    """path_exists's cheap part: 0 when start or goal is not free, 1 when the theorem answers yes, 2 when
+    the full oracle must decide."""
+    for px, py in ((start[0], start[1]), (goal[0], goal[1])):
+        if not (lo <= px <= hi and lo <= py <= hi):
+            return 0
+        for j in range(len(obstacles)):
+            x, y, r = obstacles[j, 0], obstacles[j, 1], obstacles[j, 2]
+            if r > 0 and math.hypot(px - x, py - y) < r + clearance:
+                return 0
+    for k in range(len(obstacles)):
+        x, y, r = obstacles[k, 0], obstacles[k, 1], obstacles[k, 2]
+        if r <= 0:
+            continue
+        R = r + clearance
+        if not (lo < x - R and x + R < hi and lo < y - R and y + R < hi):
+            return 2
+        for j in range(k):
+            if obstacles[j, 2] > 0:
+                R2 = obstacles[j, 2] + clearance
+                if math.hypot(x - obstacles[j, 0], y - obstacles[j, 1]) <= R + R2:
+                    return 2
+    return 1
+
+
 def path_exists(start, goal, obstacles, clearance=0.0, size=WORLD_SIZE) -> bool:
     """Whether ``shortest_path`` finds a path, answered cheaply where a theorem allows.
 
     When the inflated circles are pairwise disjoint and each lies strictly inside the shrunk square, the
     free space (a square minus disjoint discs in its interior) is connected, so a path exists iff start and
-    goal are free. Otherwise the full oracle decides. Plain Python: it is called on a handful of circles.
+    goal are free. Otherwise the full oracle decides.
     """
-    rows = obstacles.tolist() if isinstance(obstacles, np.ndarray) else obstacles
-    circles = [(float(x), float(y), r + clearance) for x, y, r in rows if r > 0]
     lo, hi = (clearance, size - clearance) if size is not None else (-math.inf, math.inf)
-    for px, py in (start, goal):
-        if not (lo <= px <= hi and lo <= py <= hi):
-            return False
-        for x, y, R in circles:
-            if math.hypot(px - x, py - y) < R:
-                return False
-    simple = True
-    for k, (x, y, R) in enumerate(circles):
-        if not (lo < x - R and x + R < hi and lo < y - R and y + R < hi):
-            simple = False
-        for x2, y2, R2 in circles[:k]:
-            if math.hypot(x - x2, y - y2) <= R + R2:
-                simple = False
-    if simple:
-        return True
+    answer = _existence_shortcut(
+        np.asarray(start, dtype=float).reshape(2),
+        np.asarray(goal, dtype=float).reshape(2),
+        np.asarray(obstacles, dtype=float).reshape(-1, 3),
+        float(clearance),
+        float(lo),
+        float(hi),
+    )
+    if answer < 2:
+        return bool(answer)
     return math.isfinite(shortest_path(start, goal, obstacles, clearance, size)[0])

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aqrr.geometry import WORLD_SIZE, path_exists
+from aqrr.geometry import WORLD_SIZE, kernel, path_exists
 
 SCENARIOS = ("fixed", "random")
 
@@ -78,88 +78,108 @@ def make_map(scenario: str, map_seed: int | None = None) -> Map:
     raise ValueError(f"unknown scenario {scenario!r}; allowed: {', '.join(SCENARIOS)}")
 
 
-# Map generation works on a handful of circles, where plain Python beats numpy's per-call overhead.
+# Map generation: a compiled loop (aqrr.geometry.kernel) reads a map seed's uniform draws in order; the
+# oracle's existence check stays in Python. Batches of candidates: the rest of a batch is dropped once a
+# circle set (or a point) is complete, so the draws a map consumes do not depend on where it stops.
+CIRCLE_BATCH = 24  # (radius, x, y) triples per batch
+POINT_BATCH = 8  # (x, y) pairs per batch
+_OUT = 3 * MAX_OBSTACLES + 5  # a candidate: n circle rows (x, y, r), start, goal, ..., heading last
 
 
-class _Uniforms:
-    """The generator's uniform draws, served in blocks from one buffer: ``take(n)`` returns exactly what
-    ``rng.random(n).tolist()`` would (a generator's doubles form one stream however they are split into
-    calls), at the cost of one numpy call per map instead of one per block."""
+@kernel
+def _candidate(u, pos, out):
+    """The next candidate map from the uniforms u[pos:] into out [_OUT]: its n circles as rows (x, y, r),
+    then start and goal, and the heading in the last slot. Returns (n, the position after its draws),
+    (-1, pos) when u runs out before the candidate is complete, or (-2, pos) when a placement fails 1000
+    batches in a row.
 
-    __slots__ = ("rng", "buf", "pos")
-
-    def __init__(self, rng: np.random.Generator, first: int):
-        self.rng, self.buf, self.pos = rng, rng.random(first).tolist(), 0
-
-    def take(self, n: int) -> list[float]:
-        pos, end = self.pos, self.pos + n
-        if end > len(self.buf):
-            self.buf = self.buf[pos:] + self.rng.random(max(n, 64)).tolist()
-            pos, end = 0, n
-        self.pos = end
-        return self.buf[pos:end]
-
-
-def _place_circles(u: _Uniforms, n: int, batch: int = 24) -> list[tuple[float, float, float]]:
-    """Greedy sequential placement: each uniform candidate is kept when it keeps MIN_GAP to every circle
-    kept before it; the range of its centre keeps MIN_GAP to the side walls. Candidates come in batches of
-    ``batch`` (radius, x, y) triples; the rest of the batch is dropped once ``n`` circles are placed."""
-    (r0, r1), (y0, y1) = RADIUS_RANGE, CENTRE_Y_RANGE
-    dr, dy, hypot = r1 - r0, y1 - y0, math.hypot  # locals: this loop is most of a map's cost
-    kept: list[tuple[float, float, float]] = []
+    Circles: greedy sequential placement; each uniform candidate is kept when it keeps MIN_GAP to every
+    circle kept before it, and its centre's range keeps MIN_GAP to the side walls. Start and goal: the first
+    draw in their region that keeps POINT_CLEARANCE to every obstacle edge.
+    """
+    (r0, r1), (y0, y1), (lo, hi) = RADIUS_RANGE, CENTRE_Y_RANGE, N_OBSTACLES
+    if pos + 2 > len(u):
+        return -1, pos
+    u_count, u_heading = u[pos], u[pos + 1]
+    at = pos + 2
+    n = lo + int(u_count * (hi - lo + 1))
+    kept = 0
     for _ in range(1000):
-        draws = u.take(3 * batch)
-        for j in range(0, 3 * batch, 3):
-            r = r0 + dr * draws[j]
+        if at + 3 * CIRCLE_BATCH > len(u):
+            return -1, pos
+        for j in range(at, at + 3 * CIRCLE_BATCH, 3):
+            r = r0 + (r1 - r0) * u[j]
             margin = r + MIN_GAP
-            x = margin + draws[j + 1] * (WORLD_SIZE - 2.0 * margin)
-            y = y0 + dy * draws[j + 2]
-            for a, b, c in kept:
-                if hypot(x - a, y - b) < margin + c:
+            x = margin + u[j + 1] * (WORLD_SIZE - 2.0 * margin)
+            y = y0 + (y1 - y0) * u[j + 2]
+            free = True
+            for q in range(kept):
+                if math.hypot(x - out[3 * q], y - out[3 * q + 1]) < margin + out[3 * q + 2]:
+                    free = False
                     break
-            else:
-                kept.append((x, y, r))
-                if len(kept) == n:
-                    return kept
-    raise RuntimeError("could not place the obstacles")  # pragma: no cover
-
-
-def _place_point(u: _Uniforms, region, circles, batch: int = 8) -> tuple[float, float]:
-    """First uniform draw in ``region`` that keeps POINT_CLEARANCE to every obstacle edge (in batches of
-    ``batch`` (x, y) pairs, like ``_place_circles``)."""
-    (x0, x1), (y0, y1) = region
-    dx, dy, hypot = x1 - x0, y1 - y0, math.hypot
-    for _ in range(1000):
-        draws = u.take(2 * batch)
-        for j in range(0, 2 * batch, 2):
-            x = x0 + dx * draws[j]
-            y = y0 + dy * draws[j + 1]
-            for a, b, c in circles:
-                if hypot(x - a, y - b) < c + POINT_CLEARANCE:
+            if free:
+                out[3 * kept], out[3 * kept + 1], out[3 * kept + 2] = x, y, r
+                kept += 1
+                if kept == n:
                     break
-            else:
-                return x, y
-    raise RuntimeError("could not place a start or goal")  # pragma: no cover
+        at += 3 * CIRCLE_BATCH
+        if kept == n:
+            break
+    if kept < n:
+        return -2, pos
+    for slot, ((x0, x1), (py0, py1)) in enumerate((START_REGION, GOAL_REGION)):
+        placed = False
+        for _ in range(1000):
+            if at + 2 * POINT_BATCH > len(u):
+                return -1, pos
+            for j in range(at, at + 2 * POINT_BATCH, 2):
+                x = x0 + (x1 - x0) * u[j]
+                y = py0 + (py1 - py0) * u[j + 1]
+                placed = True
+                for q in range(n):
+                    if math.hypot(x - out[3 * q], y - out[3 * q + 1]) < out[3 * q + 2] + POINT_CLEARANCE:
+                        placed = False
+                        break
+                if placed:
+                    out[3 * n + 2 * slot], out[3 * n + 2 * slot + 1] = x, y
+                    break
+            at += 2 * POINT_BATCH
+            if placed:
+                break
+        if not placed:
+            return -2, pos
+    out[_OUT - 1] = math.pi * (2.0 * u_heading - 1.0)
+    return n, at
 
 
 @functools.lru_cache(maxsize=8192)
 def _random_map(map_seed: int) -> Map:
+    # The usual draws: count and heading, one batch of circles, one each for start and goal.
+    return _draw_random_map(map_seed, first_draws=2 + 3 * CIRCLE_BATCH + 4 * POINT_BATCH)
+
+
+def _draw_random_map(map_seed: int, first_draws: int) -> Map:
+    """The random map of ``map_seed``, drawing ``first_draws`` uniforms first and more as needed: the map is
+    the same for any ``first_draws`` (a generator's doubles form one stream however the calls split it)."""
     rng = np.random.Generator(np.random.PCG64(map_seed))  # = np.random.default_rng(map_seed)
-    # One buffer covers the usual draws: count and heading, one batch of circles, one each for start and goal.
-    u = _Uniforms(rng, 2 + 3 * 24 + 2 * 8 + 2 * 8)
-    lo, hi = N_OBSTACLES
+    u = rng.random(first_draws)
+    out, pos = np.empty(_OUT), 0
     while True:
-        u_count, u_heading = u.take(2)
-        circles = _place_circles(u, lo + int(u_count * (hi - lo + 1)))
-        start = _place_point(u, START_REGION, circles)
-        goal = _place_point(u, GOAL_REGION, circles)
-        heading = math.pi * (2.0 * u_heading - 1.0)
+        n, after = _candidate(u, pos, out)
+        if n == -1:  # more draws, continuing the same stream, and the same candidate again
+            u = np.concatenate([u, rng.random(256)])
+            continue
+        if n == -2:
+            raise RuntimeError(f"could not place the obstacles of random map {map_seed}")  # pragma: no cover
+        pos = after
+        k = 3 * n
+        # One read-only array holds the circles, the start and the goal (views of it).
+        values = out[: k + 4].copy()
+        values.setflags(write=False)
+        circles, start, goal = values[:k].reshape(n, 3), values[k : k + 2], values[k + 2 :]
         # Accept only maps where the robot can reach the goal (the oracle's existence answer).
         if path_exists(start, goal, circles, clearance=ROBOT_RADIUS):
-            # One read-only array holds the circles, the start and the goal (views of it).
-            k = 3 * len(circles)
-            values = _frozen([v for circle in circles for v in circle] + [*start, *goal])
-            return Map(values[:k].reshape(-1, 3), values[k : k + 2], values[k + 2 :], heading)
+            return Map(circles, start, goal, float(out[_OUT - 1]))
 
 
 def padded_obstacles(obstacles: np.ndarray, rows: int = MAX_OBSTACLES) -> np.ndarray:

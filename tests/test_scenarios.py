@@ -24,6 +24,15 @@ def test_same_seed_same_map_and_a_pure_function_of_the_seed():
     assert not np.array_equal(make_map("random", 124).obstacles, a.obstacles)
 
 
+def test_a_map_does_not_depend_on_how_its_draws_are_split():
+    """Drawing 3 uniforms at first (so the compiled placement runs out and is fed more many times) gives
+    the same maps as the usual first block."""
+    for seed in range(200):
+        a, b = sc._random_map(seed), sc._draw_random_map(seed, first_draws=3)
+        assert np.array_equal(a.obstacles, b.obstacles) and a.heading == b.heading
+        assert np.array_equal(a.start, b.start) and np.array_equal(a.goal, b.goal)
+
+
 def test_maps_are_read_only():
     m = make_map("random", 5)
     with pytest.raises(ValueError):
