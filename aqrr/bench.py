@@ -154,7 +154,7 @@ def run_bench(quick: bool = False, as_json: bool = False, device: str = "cpu", s
                     f"{name:5s} E={E:<4d} {rate:12,.0f} agent-updates/s   "
                     f"FLOP utilisation {results[-1]['flop_utilization']:.1%}"
                 )
-    env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000)
+    env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000, repeats=5)
     sb3 = sb3_rate(200 if quick else 2000)
     report = {
         "machine": machine(),
