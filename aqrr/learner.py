@@ -335,7 +335,7 @@ def train(
 
     positions = getattr(env, "positions", None)
     prev_pos = None if positions is None else positions.copy()
-    has_trace = positions is not None
+    has_positions = positions is not None  # envs without positions (e.g. CartPole) get NaN path lengths
     bar = tqdm(
         total=E * cfg.episodes,
         initial=int(loop.episode.sum()),
@@ -379,7 +379,7 @@ def train(
         loop.ep_return[live] += reward[live]
         loop.ep_steps[live] += 1
         loop.ep_q[live] += max_q[live]
-        if has_trace:
+        if has_positions:
             new_pos = env.positions
             loop.ep_path[live] += np.linalg.norm(new_pos[live] - prev_pos[live], axis=1)
             for e in trace_seeds:
@@ -395,10 +395,8 @@ def train(
             loop.ep_loss_n[learning] += 1
 
         for e in np.flatnonzero(ended):
-            row = _episode_row(
-                loop, e, seeds[e], info, terminated, truncated, epsilon, time.perf_counter() - t0
-            )
-            row["path_length"] = row["path_length"] if has_trace else math.nan
+            wall = time.perf_counter() - t0
+            row = _episode_row(loop, e, seeds[e], info, terminated, truncated, epsilon, wall, has_positions)
             loop.rows.append(row)
             if e in loop.open_traces:
                 loop.traces.append(loop.open_traces.pop(e))
@@ -461,7 +459,9 @@ def _new_trace(env, e: int, seed: int, loop: _Loop, start_pos) -> dict:
     }
 
 
-def _episode_row(loop: _Loop, e: int, seed: int, info, terminated, truncated, epsilon, wall: float) -> dict:
+def _episode_row(
+    loop: _Loop, e: int, seed: int, info, terminated, truncated, epsilon, wall: float, has_positions: bool
+) -> dict:
     success = bool(np.asarray(info["success"])[e]) if "success" in info else False
     collision = bool(np.asarray(info["collision"])[e]) if "collision" in info else False
     n = loop.ep_loss_n[e]
@@ -473,7 +473,7 @@ def _episode_row(loop: _Loop, e: int, seed: int, info, terminated, truncated, ep
         "success": success,
         "collision": collision,
         "truncated": bool(truncated[e] and not terminated[e]),
-        "path_length": float(loop.ep_path[e]),
+        "path_length": float(loop.ep_path[e]) if has_positions else math.nan,
         "epsilon": float(epsilon[e]),
         "mean_loss": float(loop.ep_loss[e] / n) if n else math.nan,
         "mean_q": float(loop.ep_q[e] / loop.ep_steps[e]),
