@@ -103,8 +103,8 @@ class _Core:
 
     All float state lives in ``table`` (rows above; the attributes set in ``_bind`` are named views of it), so
     that a reset writes one column per new episode. At N = 100 a numpy call costs more than its arithmetic, so
-    the per-sub-env work of a step (move, rays, clearance) and of a reset runs in compiled loops over the
-    table's columns (``_move_kernel``, ``_sense_kernel``, ``_write_map``); the reward stays numpy over [N].
+    the per-sub-env work of a step (move, rays, clearance, reward) and of a reset runs in compiled loops over
+    the table's columns (``_move_kernel``, ``_sense_kernel``, ``_reward_kernel``, ``_write_map``).
     """
 
     def __init__(self, num_envs: int, scenario: str, max_episode_steps: int, collision_terminates: bool):
@@ -125,9 +125,8 @@ class _Core:
         """Named views of ``table`` (made again after unpickling: pickle copies views)."""
         t, n = self.table, self.n
         self.centres, self.orad = t[: 2 * _M].reshape(2, _M, n), t[2 * _M : 3 * _M]  # [2, M, N], [M, N]
-        self.orad2, self.reach2 = t[_R2 : _R2 + _M], t[_REACH2 : _REACH2 + _M]
         self.pos, self.goal, self.start = t[_X : _Y + 1], t[_GOAL_X : _GOAL_Y + 1], t[_START_X : _START_Y + 1]
-        self.heading, self.cs, self.dist, self.steps = t[_HEADING], t[_COS : _SIN + 1], t[_DIST], t[_STEPS]
+        self.heading = t[_HEADING]
 
     # What pickling keeps; _bind() makes the rest.
     _STATE = ("n", "scenario", "max_episode_steps", "collision_terminates", "rngs", "map_seeds")
