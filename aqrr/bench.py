@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import platform
-import statistics
 import time
 from pathlib import Path
 
@@ -60,7 +59,8 @@ def update_flops(cfg, obs_dim: int = 10, n_actions: int = 5) -> int:
 
 
 def matmul_reference(E: int = 100, B: int = 128, width: int = 64, repeats: int = 200) -> float:
-    """FLOP/s of torch.bmm at the learner's own shape ([E, B, 64] @ [E, 64, 64]): the attainable rate."""
+    """FLOP/s of torch.bmm at the learner's own shape ([E, B, 64] @ [E, 64, 64]): the attainable rate, so the
+    fastest of five timings (other load on a shared machine only ever slows a timing down)."""
     a, b = torch.randn(E, B, width), torch.randn(E, width, width)
     for _ in range(20):
         torch.bmm(a, b)
@@ -70,7 +70,7 @@ def matmul_reference(E: int = 100, B: int = 128, width: int = 64, repeats: int =
         for _ in range(repeats):
             torch.bmm(a, b)
         times.append(time.perf_counter() - t)
-    return 2 * E * B * width * width * repeats / statistics.median(times)
+    return 2 * E * B * width * width * repeats / min(times)
 
 
 def learner_rate(
@@ -134,27 +134,23 @@ def run_bench(quick: bool = False, as_json: bool = False, device: str = "cpu", s
     reference = matmul_reference()
     results = []
     for name in ("ddqn", "aqrr"):
-        flops = update_flops(preset(name))
         for E in seeds:
             n = steps.get(E, 200 if quick else 1000)
             rate = learner_rate(
                 name, E, n, device, learning_starts=150 if quick else None, settle=50 if quick else 200
             )
-            results.append(
-                {
-                    "preset": name,
-                    "seeds": E,
-                    "agent_updates_per_s": rate,
-                    "flop_utilization": rate * flops / reference,
-                    "flops_per_update": flops,
-                }
-            )
-            if not as_json:
-                print(
-                    f"{name:5s} E={E:<4d} {rate:12,.0f} agent-updates/s   "
-                    f"FLOP utilisation {results[-1]['flop_utilization']:.1%}"
-                )
+            results.append({"preset": name, "seeds": E, "agent_updates_per_s": rate})
     env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000, repeats=5)
+    # Measured again at the end, keeping the higher: a reference slowed by load would flatter the utilisation.
+    reference = max(reference, matmul_reference())
+    for r in results:
+        r["flops_per_update"] = update_flops(preset(r["preset"]))
+        r["flop_utilization"] = r["agent_updates_per_s"] * r["flops_per_update"] / reference
+        if not as_json:
+            print(
+                f"{r['preset']:5s} E={r['seeds']:<4d} {r['agent_updates_per_s']:12,.0f} agent-updates/s   "
+                f"FLOP utilisation {r['flop_utilization']:.1%}"
+            )
     sb3 = sb3_rate(200 if quick else 2000)
     report = {
         "machine": machine(),
