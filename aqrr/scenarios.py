@@ -78,9 +78,9 @@ def make_map(scenario: str, map_seed: int | None = None) -> Map:
     raise ValueError(f"unknown scenario {scenario!r}; allowed: {', '.join(SCENARIOS)}")
 
 
-# Map generation: a compiled loop (aqrr.geometry.kernel) reads a map seed's uniform draws in order; the
-# oracle's existence check stays in Python. Batches of candidates: the rest of a batch is dropped once a
-# circle set (or a point) is complete, so the draws a map consumes do not depend on where it stops.
+# Map generation: a compiled loop (aqrr.geometry.kernel) reads a map seed's uniform draws in order and
+# proposes a candidate, which path_exists then accepts or rejects. Candidates come in batches: the rest of a
+# batch is dropped once a circle set (or a point) is complete.
 CIRCLE_BATCH = 24  # (radius, x, y) triples per batch
 POINT_BATCH = 8  # (x, y) pairs per batch
 _OUT = 3 * MAX_OBSTACLES + 5  # a candidate: n circle rows (x, y, r), start, goal, ..., heading last
@@ -169,8 +169,8 @@ def _draw_random_map(map_seed: int, first_draws: int) -> Map:
         if n == -1:  # more draws, continuing the same stream, and the same candidate again
             u = np.concatenate([u, rng.random(256)])
             continue
-        if n == -2:
-            raise RuntimeError(f"could not place the obstacles of random map {map_seed}")  # pragma: no cover
+        if n == -2:  # pragma: no cover
+            raise RuntimeError(f"random map {map_seed}: a placement failed 1000 batches in a row")
         pos = after
         k = 3 * n
         # One read-only array holds the circles, the start and the goal (views of it).
