@@ -33,7 +33,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from aqrr import scenarios
-from aqrr.geometry import WORLD_SIZE, circle_distance, kernel, swept_hit, wall_distance
+from aqrr.geometry import WORLD_SIZE, kernel, ray_length, swept_hit
 from aqrr.scenarios import MAX_OBSTACLES, PAD_ROW, ROBOT_RADIUS, make_map
 
 ENV_ID = "aqrr/PathPlanning-v0"
@@ -260,23 +260,17 @@ def _sense_kernel(t, ray_cos_sin, features, clearance):
     the nearest obstacle (walls excluded)."""
     for i in range(t.shape[1]):
         px, py, ch, sh, dist = t[_X, i], t[_Y, i], t[_COS, i], t[_SIN, i], t[_DIST, i]
-        inside, gap = False, math.inf
+        gap = math.inf
         for j in range(_M):
             fx, fy = px - t[j, i], py - t[_M + j, i]
-            d2 = fx * fx + fy * fy
-            inside |= d2 - t[_R2 + j, i] < 0.0
-            gap = np.minimum(gap, math.sqrt(d2) - t[2 * _M + j, i])
+            gap = np.minimum(gap, math.sqrt(fx * fx + fy * fy) - t[2 * _M + j, i])
         clearance[i] = gap - ROBOT_RADIUS
+        cx, cy, r2 = t[:_M, i], t[_M : 2 * _M, i], t[_R2 : _R2 + _M, i]
         for k in range(ray_cos_sin.shape[1]):
             # The heading (ch, sh) rotated by the ray's angle.
             ux = ch * ray_cos_sin[0, k] - sh * ray_cos_sin[1, k]
             uy = sh * ray_cos_sin[0, k] + ch * ray_cos_sin[1, k]
-            ray = math.nan
-            for j in range(_M):
-                fx, fy = px - t[j, i], py - t[_M + j, i]
-                ray = np.fmin(ray, circle_distance(fx, fy, (fx * fx + fy * fy) - t[_R2 + j, i], ux, uy))
-            # fmin: a NaN (no circle hit) gives way to the wall.
-            features[k, i] = 0.0 if inside else np.fmin(ray, wall_distance(px, py, ux, uy, WORLD_SIZE))
+            features[k, i] = ray_length(px, py, ux, uy, cx, cy, r2, WORLD_SIZE)
         features[5, i] = dist
         gx, gy = t[_GOAL_X, i] - px, t[_GOAL_Y, i] - py
         if dist == 0.0:  # at the goal the bearing is undefined: read it as straight ahead

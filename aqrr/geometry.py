@@ -39,10 +39,9 @@ kernel = njit(cache=True, error_model="numpy")
 
 
 @kernel
-def circle_distance(fx, fy, cc, ux, uy):
-    """Distance along the unit ray u to a circle, from an origin at f = origin - centre with cc = |f|^2 - r^2
-    >= 0 (outside): NaN when the ray misses it or it lies behind. (An origin inside reads 0: the caller's
-    test, since it concerns every ray.)"""
+def _circle_distance(fx, fy, cc, ux, uy):
+    """Distance along the unit ray u to a circle, from an origin at f = origin - centre outside it
+    (cc = |f|^2 - r^2 >= 0): NaN when the ray misses it or it lies behind."""
     # The near root -b - sqrt(b^2 - cc) lies ahead of an outside origin exactly when b < 0. Clamping b to 0
     # turns every other case into a negative discriminant: no hit.
     b = np.minimum(fx * ux + fy * uy, 0.0)
@@ -51,11 +50,25 @@ def circle_distance(fx, fy, cc, ux, uy):
 
 
 @kernel
-def wall_distance(px, py, ux, uy, size):
+def _wall_distance(px, py, ux, uy, size):
     """Distance along the unit ray u from p inside the square [0, size]^2 to its walls."""
     tx = ((size - px) if ux > 0.0 else px) / abs(ux)  # to the wall ahead, per axis (inf when parallel)
     ty = ((size - py) if uy > 0.0 else py) / abs(uy)
     return np.maximum(np.minimum(tx, ty), 0.0)
+
+
+@kernel
+def ray_length(px, py, ux, uy, cx, cy, r2, size):
+    """Distance along the unit ray u from p to the first of the circles (centres cx, cy, squared radii r2,
+    all [M]) or to the square's walls; 0 from inside a circle."""
+    t = math.nan
+    for j in range(len(cx)):
+        fx, fy = px - cx[j], py - cy[j]
+        cc = (fx * fx + fy * fy) - r2[j]
+        if cc < 0.0:
+            return 0.0
+        t = np.fmin(t, _circle_distance(fx, fy, cc, ux, uy))
+    return np.fmin(t, _wall_distance(px, py, ux, uy, size))  # fmin: a NaN (no circle hit) gives way
 
 
 @kernel
@@ -75,18 +88,10 @@ def _ray_cast(p, angles, obstacles, size):
     n, k_rays = angles.shape
     out = np.empty((n, k_rays))
     for i in range(n):
-        px, py = p[i, 0], p[i, 1]
-        inside = False
-        for j in range(obstacles.shape[1]):
-            fx, fy = px - obstacles[i, j, 0], py - obstacles[i, j, 1]
-            inside |= fx * fx + fy * fy - obstacles[i, j, 2] ** 2 < 0.0
+        r2 = obstacles[i, :, 2] ** 2
         for k in range(k_rays):
             ux, uy = math.cos(angles[i, k]), math.sin(angles[i, k])
-            t = math.nan
-            for j in range(obstacles.shape[1]):
-                fx, fy = px - obstacles[i, j, 0], py - obstacles[i, j, 1]
-                t = np.fmin(t, circle_distance(fx, fy, fx * fx + fy * fy - obstacles[i, j, 2] ** 2, ux, uy))
-            out[i, k] = 0.0 if inside else np.fmin(t, wall_distance(px, py, ux, uy, size))
+            out[i, k] = ray_length(p[i, 0], p[i, 1], ux, uy, obstacles[i, :, 0], obstacles[i, :, 1], r2, size)
     return out
 
 
