@@ -26,6 +26,7 @@ from tqdm import tqdm
 from aqrr.config import Config, ConfigError
 from aqrr.nets import StackedAdam, flatten, forward, init_params, q_values, td_loss_grad, unflatten, with_ones
 from aqrr.replay import EpisodeStager, Replay
+from aqrr.streams import SeedStreams
 
 PATH_PLANNING = "aqrr/PathPlanning-v0"
 EPISODE_COLUMNS = (
@@ -57,10 +58,6 @@ class StoppedEarly(RuntimeError):
     """Raised by train(stop_after_checkpoints=n): the run stopped as if killed right after a checkpoint."""
 
 
-def _seed_state(seeds) -> int:
-    return int(np.random.SeedSequence([int(s) for s in seeds]).generate_state(1)[0])
-
-
 class Learner:
     """Networks, averaged-target snapshots, optimiser and replay of E seeds."""
 
@@ -75,7 +72,7 @@ class Learner:
         self.grad_steps = torch.zeros(E, dtype=torch.long, device=device)
         self.opt = StackedAdam([self.flat], cfg.lr)
         self.replay = Replay(cfg, E, obs_dim, device)
-        self.generator = torch.Generator(device=self.device).manual_seed(_seed_state(seeds))
+        self.streams = SeedStreams(seeds, self.device)
         self.n_actions = n_actions
         # Seeds per chunk of an update: on a CPU a chunk's activations (K + 1 nets on s', one on s) fit in
         # the core's cache; a GPU takes all seeds at once. Chunking changes no result, only the speed.
@@ -95,11 +92,9 @@ class Learner:
         """ε-greedy actions [E] and max_a Q(s, a) [E] for observations [E, obs_dim]."""
         x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)[:, None, :]
         q = q_values(self.online, x)[:, 0]
-        E = q.shape[0]
-        explore = torch.rand(E, generator=self.generator, device=self.device) < torch.as_tensor(
-            epsilon, device=self.device
-        )
-        random_action = torch.randint(0, self.n_actions, (E,), generator=self.generator, device=self.device)
+        u = self.streams.uniform(2)
+        explore = u[:, 0] < torch.as_tensor(epsilon, device=self.device)
+        random_action = (u[:, 1] * self.n_actions).long().clamp_max(self.n_actions - 1)
         action = torch.where(explore, random_action, q.argmax(1))
         return action.cpu().numpy(), q.max(1).values.cpu().numpy()
 
@@ -144,7 +139,7 @@ class Learner:
         # out of the computation altogether.
         rows = None if 4 * n_on >= 3 * E else torch.nonzero(active).flatten()
         if batch is None:
-            batch = self.replay.sample(self.generator, rows)
+            batch = self.replay.sample(self.streams, rows, drawing=active if rows is None else None)
         elif rows is not None:
             batch = {k: v[rows] for k, v in batch.items()}
         td2, grads = [], []
@@ -195,7 +190,7 @@ class Learner:
             "grad_steps": self.grad_steps,
             "opt": self.opt.state_dict(),
             "replay": self.replay.state_dict(),
-            "generator": self.generator.get_state(),
+            "streams": self.streams.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -205,7 +200,7 @@ class Learner:
         self.grad_steps.copy_(state["grad_steps"])
         self.opt.load_state_dict(state["opt"])
         self.replay.load_state_dict(state["replay"])
-        self.generator.set_state(state["generator"])
+        self.streams.load_state_dict(state["streams"])
 
 
 # --- the training loop -----------------------------------------------------------------------------

@@ -145,12 +145,11 @@ class Ring:
         self.ptr = (self.ptr + counts) % self.capacity
         self.size = np.minimum(self.size + counts, self.capacity)
 
-    def uniform(self, n: int, generator: torch.Generator, rows=None) -> torch.Tensor:
+    def uniform(self, u: torch.Tensor, rows=None) -> torch.Tensor:
         """[E', n] slots drawn uniformly with replacement from the stored transitions of each seed in `rows`
-        (a long tensor of seed indices; None = all seeds)."""
+        (a long tensor of seed indices; None = all seeds), from uniforms u [E', n] in [0, 1)."""
         size = torch.from_numpy(np.maximum(self.size, 1)).to(self.data["obs"].device)
         size = size if rows is None else size[rows]
-        u = torch.rand(len(size), n, generator=generator, device=size.device)
         return (u * size[:, None]).long().clamp_max(size[:, None] - 1)
 
     def gather(self, slots: torch.Tensor, rows=None) -> dict[str, torch.Tensor]:
@@ -176,17 +175,20 @@ def round_half_up(x: float) -> int:
     return int(math.floor(x + 0.5))
 
 
-def reward_prioritized(
-    rewards: torch.Tensor, batch: int, top_h: float, generator: torch.Generator
-) -> torch.Tensor:
+def prioritized_keys(candidates: int, batch: int, top_h: float) -> int:
+    """How many uniforms `reward_prioritized` takes: one per candidate outside the top round(batch·h)."""
+    return candidates - round_half_up(batch * top_h)
+
+
+def reward_prioritized(rewards: torch.Tensor, batch: int, top_h: float, keys: torch.Tensor) -> torch.Tensor:
     """Positions [E, batch] into a candidate set with stored rewards [E, m] (§3.2.3, step 8): the top
     round(batch·h) by reward, then the rest of the batch uniformly without replacement from the other
-    candidates. Ties keep the candidates' draw order (stable sort)."""
+    candidates, the ones with the smallest of the uniform `keys` [E, prioritized_keys(m, batch, h)]. Ties
+    keep the candidates' draw order (stable sort)."""
     n_top = round_half_up(batch * top_h)
     order = torch.sort(rewards, dim=1, descending=True, stable=True).indices
     top, rest = order[:, :n_top], order[:, n_top:]
-    keys = torch.rand(rest.shape, generator=generator, device=rest.device)
-    fill = rest.gather(1, keys.argsort(dim=1)[:, : batch - n_top])
+    fill = rest.gather(1, keys.argsort(dim=1, stable=True)[:, : batch - n_top])
     return torch.cat([top, fill], dim=1)
 
 
@@ -223,16 +225,24 @@ class Replay:
         share = self.pool_loss[0] / (self.pool_loss[0] + self.pool_loss[1]).clamp_min(1e-12)
         return share.clamp(self.cfg.ecms_share_min, self.cfg.ecms_share_max)
 
-    def sample(self, generator: torch.Generator, rows=None) -> dict[str, torch.Tensor]:
-        """A batch [E', B, ...] for the seeds in `rows` (None = all), by the config's selection rule."""
+    def sample(self, streams, rows=None, drawing=None) -> dict[str, torch.Tensor]:
+        """A batch [E', B, ...] for the seeds in `rows` (None = all), by the config's selection rule, from
+        each seed's own stream in `streams` (aqrr.streams.SeedStreams). Only the seeds in `drawing` ([E]
+        bool, None = all) draw; the other rows hold slot 0 of their seed, for the caller to discard."""
         cfg, B = self.cfg, self.cfg.batch_size
+
+        def draw(n: int) -> torch.Tensor:
+            return streams.uniform(n, rows, drawing)
+
         if cfg.selection == "uniform":
-            return self.pools[0].gather(self.pools[0].uniform(B, generator, rows), rows)
+            return self.pools[0].gather(self.pools[0].uniform(draw(B), rows), rows)
         if cfg.selection == "reward_prioritized":
             ring = self.pools[0]
-            cand = ring.uniform(math.ceil(B * cfg.expand_c), generator, rows)
+            m = math.ceil(B * cfg.expand_c)
+            cand = ring.uniform(draw(m), rows)
             stored = ring.data["reward"] if rows is None else ring.data["reward"][rows]
-            pick = reward_prioritized(stored.gather(1, cand), B, cfg.top_h, generator)
+            keys = draw(prioritized_keys(m, B, cfg.top_h))
+            pick = reward_prioritized(stored.gather(1, cand), B, cfg.top_h, keys)
             return ring.gather(cand.gather(1, pick), rows)
         # classified: the first n_obs rows of each seed's batch come from the obstacle pool.
         device = self.pool_loss.device
@@ -241,8 +251,8 @@ class Replay:
         rest_size = torch.from_numpy(self.pools[1].size).to(device)[pick_rows]
         n_obs = torch.round(self.obstacle_share()[pick_rows] * B).long()
         n_obs = torch.where(obs_size == 0, 0, torch.where(rest_size == 0, B, n_obs))
-        a = self.pools[0].gather(self.pools[0].uniform(B, generator, rows), rows)
-        b = self.pools[1].gather(self.pools[1].uniform(B, generator, rows), rows)
+        a = self.pools[0].gather(self.pools[0].uniform(draw(B), rows), rows)
+        b = self.pools[1].gather(self.pools[1].uniform(draw(B), rows), rows)
         from_obs = torch.arange(B, device=device)[None, :] < n_obs[:, None]
         out = {}
         for k in a:

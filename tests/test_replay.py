@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from aqrr.config import Config
-from aqrr.replay import EpisodeStager, Replay, Ring, reward_prioritized, reward_to_go
+from aqrr.replay import EpisodeStager, Replay, Ring, prioritized_keys, reward_prioritized, reward_to_go
+from aqrr.streams import SeedStreams
 
 
 def run_episode(stager, length, end, rewards=None, E=1):
@@ -138,16 +139,20 @@ def test_ring_wraps_around_fifo():
 def test_uniform_samples_only_stored_slots():
     ring = Ring(3, capacity=100, obs_dim=1)
     ring.size[:] = [1, 7, 100]
-    slots = ring.uniform(5000, torch.Generator().manual_seed(0))
+    slots = ring.uniform(torch.rand(3, 5000, generator=torch.Generator().manual_seed(0), dtype=torch.float64))
     for e, size in enumerate([1, 7, 100]):
         assert slots[e].min() >= 0 and slots[e].max() == size - 1
     assert len(torch.unique(slots[1])) == 7
 
 
+def _keys(rewards, batch, h, seed):
+    shape = (rewards.shape[0], prioritized_keys(rewards.shape[1], batch, h))
+    return torch.rand(shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+
+
 def test_reward_prioritized_top_k_and_fill():
-    g = torch.Generator().manual_seed(0)
     rewards = torch.tensor([[5.0, 1.0, 9.0, 3.0, 7.0, 2.0], [0.0, 0.0, 1.0, 0.0, 0.0, 2.0]])
-    pick = reward_prioritized(rewards, batch=4, top_h=0.5, generator=g)
+    pick = reward_prioritized(rewards, batch=4, top_h=0.5, keys=_keys(rewards, 4, 0.5, 0))
     assert pick.shape == (2, 4)
     assert pick[0, :2].tolist() == [2, 4]  # the two highest rewards, in order
     assert pick[1, :2].tolist() == [5, 2]
@@ -158,19 +163,19 @@ def test_reward_prioritized_top_k_and_fill():
 
 def test_reward_prioritized_proportions_and_determinism():
     rewards = torch.arange(12.0).repeat(2000, 1)  # m = 12 candidates, batch 8, h = 0.5: top 4, fill 4 of 8
-    pick = reward_prioritized(rewards, batch=8, top_h=0.5, generator=torch.Generator().manual_seed(1))
+    pick = reward_prioritized(rewards, batch=8, top_h=0.5, keys=_keys(rewards, 8, 0.5, 1))
     assert (pick[:, :4] == torch.tensor([11, 10, 9, 8])).all()
     counts = torch.bincount(pick[:, 4:].flatten(), minlength=12).float() / 2000
     assert torch.allclose(counts[:8], torch.full((8,), 0.5), atol=0.04)  # each rest candidate: 4/8
     assert (counts[8:] == 0).all()
-    again = reward_prioritized(rewards, batch=8, top_h=0.5, generator=torch.Generator().manual_seed(1))
+    again = reward_prioritized(rewards, batch=8, top_h=0.5, keys=_keys(rewards, 8, 0.5, 1))
     assert torch.equal(pick, again)
 
 
 @pytest.mark.parametrize("h,expected_top", [(0.0, 0), (1.0, 8), (0.25, 2), (0.3125, 3)])  # 8*0.3125 = 2.5
 def test_reward_prioritized_extremes_and_half_up(h, expected_top):
     rewards = torch.arange(12.0)[None]
-    pick = reward_prioritized(rewards, batch=8, top_h=h, generator=torch.Generator().manual_seed(0))
+    pick = reward_prioritized(rewards, batch=8, top_h=h, keys=_keys(rewards, 8, h, 0))
     assert pick[0, :expected_top].tolist() == list(range(11, 11 - expected_top, -1))
 
 
@@ -199,7 +204,7 @@ def test_classified_routing_and_share():
     assert replay.size.tolist() == [8, 4]
     replay.pool_loss[:] = torch.tensor([[3.0, 3.0], [1.0, 1.0]], dtype=torch.float64)  # share 0.75
     assert torch.allclose(replay.obstacle_share(), torch.tensor([0.75, 0.75], dtype=torch.float64))
-    b = replay.sample(torch.Generator().manual_seed(0))
+    b = replay.sample(SeedStreams([0, 1]))
     assert (b["reward"][0] == -1).sum() == 8  # round(0.75 * 10) rows from the obstacle pool
     assert (b["reward"][1] == 1).all()  # an empty obstacle pool gives the whole batch to the other
     replay.pool_loss[:] = torch.tensor([[100.0, 100.0], [1.0, 1.0]], dtype=torch.float64)

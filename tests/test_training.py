@@ -46,16 +46,17 @@ def test_same_seeds_same_run_different_seeds_differ():
     assert not torch.equal(a.weights[0], c.weights[0])
 
 
-def test_a_seed_trains_the_same_alone_until_learning_starts():
-    """Before learning starts only the env and exploration act; seed 0's first episode must not depend on
-    which other seeds share the batch for its map and start (the env stream is per seed)."""
-    cfg = preset("ddqn").replace(
-        episodes=1, eps_start=0.0, eps_end=0.0, learning_starts=2000, buffer_size=2000
-    )
+@pytest.mark.parametrize("name", ["aqrr", "ecms_ddqn", "ms_ddqn"])
+def test_a_seed_trains_the_same_alone_as_in_a_batch(name):
+    """Every random choice comes from the seed's own stream (aqrr.streams), so seed 3's whole training,
+    learning included, must not depend on which seeds share its batch, nor on where it sits in it."""
+    cfg = preset(name).replace(episodes=25, **SMALL)
     alone = train(cfg, [3], scenario="random", progress=False)
-    batch = train(cfg, [3, 4, 5], scenario="random", progress=False)
-    cols = ["steps", "return", "success", "collision", "path_length"]
-    assert alone.episodes[cols].iloc[0].equals(batch.episodes[batch.episodes["seed"] == 3][cols].iloc[0])
+    batch = train(cfg, [4, 3, 0], scenario="random", progress=False)
+    mine = batch.episodes[batch.episodes["seed"] == 3].reset_index(drop=True)
+    assert _no_wall(alone.episodes).equals(_no_wall(mine))
+    assert alone.metrics["gradient_steps"] > 100  # it did learn
+    assert all(torch.equal(p[0], q[1]) for p, q in zip(alone.weights, batch.weights, strict=True))
 
 
 @pytest.mark.parametrize("name", ["ddqn", "aqrr", "ecms_ddqn"])
