@@ -59,7 +59,8 @@ class SeedStreams:
         rows its batch-mates make it compute."""
         which = np.arange(len(self.state)) if rows is None else rows.cpu().numpy().astype(np.int64)
         if drawing is not None:
-            which = np.where(np.asarray(drawing.cpu() if torch.is_tensor(drawing) else drawing)[which], which, -1)
+            drawing = drawing.cpu().numpy() if torch.is_tensor(drawing) else np.asarray(drawing)
+            which = np.where(drawing[which], which, -1)
         out = np.empty((len(which), n))
         _draw(self.state, which, out)
         return torch.from_numpy(out).to(self.device)
