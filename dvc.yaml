@@ -12,7 +12,8 @@ stages:
       jupytext --to ipynb --output - notebooks/train.py
       | TQDM_MININTERVAL=10 papermill --no-progress-bar - runs/${item.scenario}/${item.variant}.ipynb
       -p scenario ${item.scenario} -p variant ${item.variant}
-      -p seeds ${study.seeds} -p episodes ${study.episodes} -p device ${study.device} -p threads ${study.threads}
+      -p seeds ${study.seeds} -p episodes ${study.episodes} -p device ${study.device}
+      -p threads ${study.threads} -p workers ${study.workers}
       -p out runs/${item.scenario}/${item.variant}
       -p recording runs/${item.scenario}/${item.variant}.rrd
       -p metrics metrics/${item.scenario}-${item.variant}.json
@@ -39,6 +40,7 @@ stages:
       - study.episodes
       - study.device
       - study.threads
+      - study.workers
       - config
       - eval
       - trace

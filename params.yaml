@@ -5,7 +5,8 @@ study:
   seeds: 100          # trainings per (scenario, variant): seeds 0..99 (paper §4.2: 100 trainings)
   episodes: 100       # episodes per training (Table 1: maximum number of iterations)
   device: cpu
-  threads: 1         # torch CPU threads; the per-seed matmuls are tiny, extra threads mostly wait
+  threads: 1         # torch CPU threads, shared out among the workers (each gets at least 1)
+  workers: 2         # processes the seeds are split over, one per core; results do not depend on it
 
 # Paper Table 1, applied to every variant (they override the preset; the presets share these defaults).
 config:

@@ -74,10 +74,17 @@ def matmul_reference(E: int = 100, B: int = 128, width: int = 64, repeats: int =
 
 
 def learner_rate(
-    name: str, E: int, steps: int, device: str = "cpu", learning_starts: int | None = None, settle: int = 200
+    name: str,
+    E: int,
+    steps: int,
+    device: str = "cpu",
+    learning_starts: int | None = None,
+    settle: int = 200,
+    workers: int = 1,
 ) -> float:
     """Agent-updates/s of `train` for preset `name` with E seeds, over `steps` lockstep steps after warm-up:
-    two runs from the same start, one `steps` longer; their difference is timed (runs are deterministic)."""
+    two runs from the same start, one `steps` longer; their difference is timed (runs are deterministic).
+    With `workers` > 1 both runs start their worker processes, so that cost cancels too."""
     from aqrr.learner import train
 
     cfg = preset(name)
@@ -86,11 +93,13 @@ def learner_rate(
     # `settle` steps past learning_starts: every seed is learning (redistribution stores at episode end).
     warm = cfg.learning_starts + settle
     seeds = list(range(E))
+    if workers > 1:  # starts the worker server, which only the first sharded run would otherwise pay for
+        train(cfg, seeds, "fixed", device=device, progress=False, max_steps=1, workers=workers)
     t = time.perf_counter()
-    r_warm = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm)
+    r_warm = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm, workers=workers)
     t_warm = time.perf_counter() - t
     t = time.perf_counter()
-    r_all = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm + steps)
+    r_all = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm + steps, workers=workers)
     t_all = time.perf_counter() - t
     updates = r_all.metrics["gradient_steps"] - r_warm.metrics["gradient_steps"]
     return updates / max(t_all - t_warm, 1e-9)

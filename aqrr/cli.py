@@ -79,7 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="train one variant on one scenario, all seeds at once",
         description="Train SEEDS seeds (0..SEEDS-1, or --seed-list) of one variant in lockstep. "
         "Writes config.json, episodes.parquet, weights.pt, checkpoint.pt, traces.json and "
-        "metrics.json into --out.",
+        "metrics.json into --out. With --workers N the seeds are split over N processes, each with "
+        "its run directory and checkpoint under --out/shards/; the result is the same for any N.",
     )
     t.add_argument("--variant", default="aqrr", help=f"preset: {', '.join(PRESETS)} (default aqrr)")
     t.add_argument("--scenario", default="fixed", help="fixed or random (default fixed)")
@@ -90,7 +91,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--out", required=True, type=Path, help="run directory")
     t.add_argument("--device", default="cpu", help="cpu (default) or cuda")
-    t.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.pt if there is one")
+    t.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the checkpoint(s) in --out if there are any (same --workers as before)",
+    )
+    t.add_argument(
+        "--workers",
+        type=_positive,
+        default=1,
+        help="processes to split the seeds over, e.g. one per core (default 1); same result for any N",
+    )
     t.add_argument(
         "--set",
         dest="overrides",
@@ -163,6 +174,7 @@ def _train(args) -> None:
         progress=not args.quiet,
         trace_seeds=args.trace_seeds,
         trace_episodes=trace_episodes,
+        workers=args.workers,
     )
     print(json.dumps(result.metrics, indent=2))
 

@@ -284,6 +284,8 @@ def train(
     env_id: str = PATH_PLANNING,
     stop_after_checkpoints: int | None = None,
     max_steps: int | None = None,
+    workers: int = 1,
+    _on_episodes=None,
 ) -> TrainResult:
     """Train every seed in `seeds` for cfg.episodes episodes of `scenario`, all at once.
 
@@ -292,16 +294,39 @@ def train(
     is continued, and the result is identical to an uninterrupted run. `stop_after_checkpoints` stops early
     after that many checkpoints (to test resuming); `max_steps` stops after that many lockstep steps
     (benchmarks; the result then covers only the finished episodes).
+
+    `workers` > 1 splits the seeds into that many contiguous groups, each trained as its own batch in its
+    own process (see `_train_sharded`); since every seed's training is independent of its batch-mates, the
+    result is the same as with one worker, only the wall-clock fields differ.
     """
     seeds = check_seeds(seeds)
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("device 'cuda' requested but CUDA is not available; use --device cpu")
+    if not isinstance(workers, int) or workers < 1:
+        raise ConfigError(f"workers must be an integer >= 1, got {workers!r}")
+    out = Path(out) if out is not None else None
+    if resume and out is not None:
+        _check_resume_layout(out, min(workers, len(seeds)))
+    if min(workers, len(seeds)) > 1:
+        probe = make_env(env_id, 1, scenario, cfg)  # bad input fails here, before any worker starts
+        dims = (int(np.prod(probe.single_observation_space.shape)), int(probe.single_action_space.n))
+        shard_args = dict(
+            cfg=cfg,
+            scenario=scenario,
+            device=device,
+            resume=resume,
+            trace_seeds=trace_seeds,
+            trace_episodes=trace_episodes,
+            env_id=env_id,
+            stop_after_checkpoints=stop_after_checkpoints,
+            max_steps=max_steps,
+        )
+        return _train_sharded(seeds, out, min(workers, len(seeds)), dims, progress, shard_args)
     env = make_env(env_id, len(seeds), scenario, cfg)
     obs_dim = int(np.prod(env.single_observation_space.shape))
     n_actions = int(env.single_action_space.n)
     E = len(seeds)
     run = {"config": cfg.to_dict(), "seeds": seeds, "scenario": scenario, "env_id": env_id, "device": device}
-    out = Path(out) if out is not None else None
     ckpt_path = out / "checkpoint.pt" if out is not None else None
 
     learner = Learner(cfg, seeds, obs_dim, n_actions, device)
@@ -322,6 +347,8 @@ def train(
         loop = ckpt["loop"]
         env = pickle.loads(ckpt["env"])
         obs = ckpt["obs"]
+        if _on_episodes is not None:  # a worker tells its parent's progress bar what is done already
+            _on_episodes(int(loop.episode.sum()))
     else:
         obs, _ = env.reset(seed=seeds)
     if out is not None:
@@ -400,6 +427,8 @@ def train(
             loop.ep_q[e] = 0
             loop.ep_start_step[e] = loop.global_step + 1
         bar.update(int(ended.sum()))
+        if _on_episodes is not None and ended.any():
+            _on_episodes(int(ended.sum()))
         loop.was_done = done & live
         loop.global_step += 1
         obs = next_obs
@@ -417,27 +446,154 @@ def train(
     loop.elapsed = time.perf_counter() - t0
     episodes = pd.DataFrame(loop.rows, columns=list(EPISODE_COLUMNS)).sort_values(["seed", "episode"])
     episodes = episodes.reset_index(drop=True)
-    metrics = summarise(episodes, loop, learner, E)
+    metrics = summarise(episodes, loop.elapsed, loop.global_step, int(learner.grad_steps.sum()), E)
     weights = learner.weights()
+    # In seed order (then episode), not in the order the episodes ended, which depends on the batch.
+    traces = sorted(loop.traces, key=lambda t: (seeds.index(t["seed"]), t["episode"]))
     if out is not None:
         save_checkpoint()
-        _atomic_write(out / "episodes.parquet", lambda p: episodes.to_parquet(p, index=False))
-        _atomic_write(
-            out / "weights.pt",
-            lambda p: torch.save(
-                {
-                    "seeds": seeds,
-                    "config": cfg.to_dict(),
-                    "obs_dim": obs_dim,
-                    "n_actions": n_actions,
-                    "params": weights,
-                },
-                p,
-            ),
+        _write_outputs(out, episodes, weights, traces, metrics, seeds, cfg, obs_dim, n_actions)
+    return TrainResult(out, episodes, metrics, weights, traces)
+
+
+def _write_outputs(out: Path, episodes, weights, traces, metrics, seeds, cfg, obs_dim, n_actions) -> None:
+    _atomic_write(out / "episodes.parquet", lambda p: episodes.to_parquet(p, index=False))
+    _atomic_write(
+        out / "weights.pt",
+        lambda p: torch.save(
+            {
+                "seeds": seeds,
+                "config": cfg.to_dict(),
+                "obs_dim": obs_dim,
+                "n_actions": n_actions,
+                "params": weights,
+            },
+            p,
+        ),
+    )
+    _atomic_write(out / "traces.json", lambda p: p.write_text(json.dumps(traces)))
+    _atomic_write(out / "metrics.json", lambda p: p.write_text(json.dumps(metrics, indent=2)))
+
+
+# --- several worker processes ------------------------------------------------------------------------
+# Python's own overhead (dispatching small tensor ops, the loop) is a large part of a lockstep step and holds
+# the GIL, so threads cannot use the second core; processes can. Each worker trains a contiguous group of
+# the seeds as one batch, writes a run directory of its own under out/shards/<k>/ (its checkpoint included),
+# and sends its result back; the parent merges them in seed order.
+
+
+def _check_resume_layout(out: Path, workers: int) -> None:
+    """--resume must use the worker count the checkpoints were written with: each worker's checkpoint holds
+    only its own group of seeds."""
+    if not out.exists():
+        return
+    shards = sorted(p for p in (out / "shards").glob("*") if (p / "checkpoint.pt").exists())
+    found = len(shards) if shards else (1 if (out / "checkpoint.pt").exists() else None)
+    if found is not None and found != workers:
+        raise ConfigError(
+            f"--resume: {out} was checkpointed by {found} worker(s); resume it with --workers {found}"
         )
-        _atomic_write(out / "traces.json", lambda p: p.write_text(json.dumps(loop.traces)))
-        _atomic_write(out / "metrics.json", lambda p: p.write_text(json.dumps(metrics, indent=2)))
-    return TrainResult(out, episodes, metrics, weights, loop.traces)
+
+
+def _shard_main(k: int, queue, threads: int, args: dict) -> None:
+    torch.set_num_threads(threads)
+    try:
+        result = train(**args, progress=False, _on_episodes=lambda n: queue.put(("episodes", k, n)))
+        # As bytes: a queue would pass tensors as shared-memory handles, which die with this process.
+        queue.put(("done", k, pickle.dumps(result)))
+    except BaseException as exc:  # sent to the parent, which re-raises it
+        import traceback
+
+        queue.put(("error", k, (exc, traceback.format_exc())))
+
+
+def _train_sharded(seeds, out, workers: int, dims, progress: bool, shard_args: dict) -> TrainResult:
+    """train() with the seeds split over `workers` processes; `shard_args` are train's other arguments."""
+    import multiprocessing as mp
+    import queue as queue_module
+
+    # forkserver: workers fork from a clean server that imported aqrr once (fast, and safe with torch's
+    # OpenMP pool, which a plain fork of a busy parent is not).
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["aqrr.learner"])
+    else:
+        ctx = mp.get_context("spawn")
+    cfg = shard_args["cfg"]
+    groups = [g.tolist() for g in np.array_split(np.array(seeds), workers)]
+    threads = max(1, torch.get_num_threads() // workers)
+    t0 = time.perf_counter()
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        run = {
+            "config": cfg.to_dict(),
+            "seeds": seeds,
+            **{k: shard_args[k] for k in ("scenario", "env_id", "device")},
+        }
+        _atomic_write(out / "config.json", lambda p: p.write_text(json.dumps(run, indent=2)))
+    queue = ctx.Queue()
+    procs = []
+    for k, group in enumerate(groups):
+        args = {**shard_args, "seeds": group, "out": None if out is None else out / "shards" / str(k)}
+        procs.append(ctx.Process(target=_shard_main, args=(k, queue, threads, args), daemon=True))
+        procs[-1].start()
+    bar = tqdm(
+        total=len(seeds) * cfg.episodes,
+        disable=not progress,
+        desc=f"train {shard_args['scenario']} ({workers} workers)",
+        unit="ep",
+        smoothing=0.05,
+    )
+    results, errors = {}, []
+    try:
+        while len(results) + len(errors) < workers:
+            try:
+                kind, k, payload = queue.get(timeout=1.0)
+            except queue_module.Empty:
+                dead = [
+                    k for k, p in enumerate(procs) if not p.is_alive() and k not in results and p.exitcode
+                ]
+                if dead and queue.empty():
+                    raise RuntimeError(
+                        f"training worker(s) {dead} died (exit code {procs[dead[0]].exitcode})"
+                    ) from None
+                continue
+            if kind == "episodes":
+                bar.update(payload)
+            elif kind == "done":
+                results[k] = pickle.loads(payload)
+            else:
+                errors.append(payload)
+                if not isinstance(payload[0], StoppedEarly):
+                    break  # a real failure: stop the other workers (their checkpoints stay as written)
+    finally:
+        bar.close()
+        for p in procs:
+            if p.is_alive() and errors and not isinstance(errors[0][0], StoppedEarly):
+                p.terminate()
+            p.join()
+    if errors:
+        exc, tb = errors[0]
+        if isinstance(exc, (ConfigError, TrainingDiverged, StoppedEarly)):
+            raise exc
+        raise RuntimeError(f"a training worker failed:\n{tb}")
+    parts = [results[k] for k in range(workers)]
+    episodes = pd.concat([r.episodes for r in parts]).sort_values(["seed", "episode"]).reset_index(drop=True)
+    weights = [torch.cat(ws) for ws in zip(*(r.weights for r in parts), strict=True)]
+    traces = [t for r in parts for t in r.traces]
+    elapsed = time.perf_counter() - t0
+    if shard_args["resume"]:  # as with one worker, the wall time includes the interrupted part
+        elapsed = max(elapsed, max(r.metrics["wall_time_s"] for r in parts))
+    metrics = summarise(
+        episodes,
+        elapsed,
+        max(r.metrics["lockstep_steps"] for r in parts),
+        sum(r.metrics["gradient_steps"] for r in parts),
+        len(seeds),
+    )
+    if out is not None:
+        _write_outputs(out, episodes, weights, traces, metrics, seeds, cfg, *dims)
+    return TrainResult(out, episodes, metrics, weights, traces)
 
 
 def _new_trace(env, e: int, seed: int, loop: _Loop, start_pos) -> dict:
@@ -476,16 +632,18 @@ def _episode_row(
     }
 
 
-def summarise(episodes: pd.DataFrame, loop: _Loop, learner: Learner, E: int) -> dict:
+def summarise(
+    episodes: pd.DataFrame, elapsed: float, lockstep_steps: int, gradient_steps: int, E: int
+) -> dict:
     last = episodes[episodes["episode"] >= episodes["episode"].max() - 9]
     return {
         "n_seeds": E,
         "episodes": int(episodes["episode"].max()) + 1 if len(episodes) else 0,
-        "wall_time_s": loop.elapsed,
-        "wall_time_per_training_s": loop.elapsed / E,
-        "lockstep_steps": loop.global_step,
+        "wall_time_s": elapsed,
+        "wall_time_per_training_s": elapsed / E,
+        "lockstep_steps": lockstep_steps,
         "env_steps": int(episodes["steps"].sum()),
-        "gradient_steps": int(learner.grad_steps.sum()),
+        "gradient_steps": gradient_steps,
         "last10_return_mean": float(last["return"].mean()),
         "last10_steps_mean": float(last["steps"].mean()),
         "last10_reward_per_step_mean": float((last["return"] / last["steps"]).mean()),

@@ -23,6 +23,7 @@
 
 # %%
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -46,6 +47,7 @@ seeds = 4  # number of trainings: seeds 0 .. seeds-1
 episodes = 10  # episodes per training
 device = "cpu"
 threads = 0  # torch CPU threads; 0: the torch default
+workers = 1  # processes the seeds are split over (the result is the same for any number)
 out = "runs/fixed/aqrr"  # the run folder
 recording = ""  # the .rrd to write; empty: <out>.rrd
 metrics = ""  # a small DVC metrics JSON to write; empty: none
@@ -79,11 +81,15 @@ res = train(
     progress=True,
     trace_seeds=tuple(seed_list[: int(trace_seeds)]),
     trace_episodes=tuple(traced_episodes),
+    workers=int(workers),
 )
 train_s = time.time() - t0
 # The checkpoint (replay buffers included: hundreds of MB at 100 seeds) only serves to resume an interrupted
 # training. A finished stage never needs it, and DVC would cache a copy of it for every stage.
+# With several workers, out/shards/ holds each worker's own run directory and checkpoint: the merged files
+# in out/ have everything in them.
 Path(out, "checkpoint.pt").unlink(missing_ok=True)
+shutil.rmtree(Path(out, "shards"), ignore_errors=True)
 episodes_df = res.episodes
 print(f"trained in {train_s:.1f} s ({res.metrics['wall_time_per_training_s']:.2f} s per training, amortised)")
 

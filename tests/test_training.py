@@ -114,6 +114,7 @@ BAD = [
     (["--variant", "nope"], "unknown variant"),
     (["--scenario", "maze"], "unknown scenario"),
     (["--seeds", "0"], "must be > 0"),
+    (["--workers", "0"], "must be > 0"),
     (["--episodes", "-3"], "must be > 0"),
     (["--set", "top_h=1.5"], "top_h"),
     (["--set", "expand_c=0.5"], "expand_c"),
@@ -126,7 +127,11 @@ BAD = [
 @pytest.mark.parametrize("args,message", BAD)
 def test_cli_rejects_bad_input_in_one_line(tmp_path, capsys, args, message):
     out = tmp_path / "run"
-    with pytest.raises(SystemExit) if args[0] in ("--seeds", "--episodes") else contextlib.nullcontext():
+    with (
+        pytest.raises(SystemExit)
+        if args[0] in ("--seeds", "--episodes", "--workers")
+        else contextlib.nullcontext()
+    ):
         code = main(["train", "--out", str(out), "--quiet", *args])
         assert code == 2
     err = capsys.readouterr().err.strip()
@@ -160,3 +165,43 @@ def test_cli_resume_with_a_different_config_exits_2(tmp_path, capsys):
     )
     assert code == 2
     assert "different setup" in capsys.readouterr().err
+
+
+def test_workers_split_the_seeds_and_change_no_result(tmp_path):
+    cfg = preset("aqrr").replace(episodes=8, **SMALL)
+    seeds = [0, 1, 2, 5, 7]
+    kw = dict(scenario="random", progress=False, trace_seeds=[1, 7], trace_episodes=[0, 7])
+    one = train(cfg, seeds, out=tmp_path / "one", **kw)
+    two = train(cfg, seeds, out=tmp_path / "two", workers=2, **kw)
+    assert _no_wall(one.episodes).equals(_no_wall(two.episodes))
+    assert all(torch.equal(p, q) for p, q in zip(one.weights, two.weights, strict=True))
+    assert one.traces == two.traces and len(two.traces) == 4
+    for key in one.metrics:
+        if "wall_time" not in key:
+            assert one.metrics[key] == two.metrics[key], key
+    for name in ("config.json", "traces.json"):
+        assert (tmp_path / "one" / name).read_text() == (tmp_path / "two" / name).read_text()
+    saved = torch.load(tmp_path / "two" / "weights.pt", weights_only=False)
+    assert saved["seeds"] == seeds and saved["params"][0].shape == (5, 10, cfg.hidden[0])
+    assert sorted(p.name for p in (tmp_path / "two" / "shards").iterdir()) == ["0", "1"]
+
+
+def test_resume_with_workers_is_identical_and_needs_the_same_count(tmp_path):
+    cfg = preset("ecms_ddqn").replace(episodes=6, checkpoint_every=2, **SMALL)
+    kw = dict(scenario="random", progress=False, workers=2)
+    full = train(cfg, [0, 1, 2], **kw)
+    with pytest.raises(StoppedEarly):
+        train(cfg, [0, 1, 2], out=tmp_path, stop_after_checkpoints=1, **kw)
+    with pytest.raises(ConfigError, match="checkpointed by 2 worker"):
+        train(cfg, [0, 1, 2], scenario="random", out=tmp_path, progress=False, resume=True)
+    resumed = train(cfg, [0, 1, 2], out=tmp_path, resume=True, **kw)
+    assert _no_wall(full.episodes).equals(_no_wall(resumed.episodes))
+    assert all(torch.equal(p, q) for p, q in zip(full.weights, resumed.weights, strict=True))
+
+
+def test_a_failing_worker_fails_the_run_with_its_error(tmp_path):
+    cfg = preset("ddqn").replace(episodes=50, checkpoint_every=1, lr=1e30, **SMALL)
+    with pytest.raises(TrainingDiverged, match="NaN or inf"):
+        train(cfg, [0, 1], scenario="fixed", out=tmp_path, progress=False, workers=2)
+    with pytest.raises(ConfigError, match="workers"):
+        train(cfg, [0, 1], progress=False, workers=0)
