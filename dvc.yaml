@@ -34,6 +34,7 @@ stages:
       - aqrr/recording.py
       - aqrr/plotting.py
       - aqrr/stats.py
+      - aqrr/streams.py
       - notebooks/train.py
     params:
       - study.seeds

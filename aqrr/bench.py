@@ -58,9 +58,19 @@ def update_flops(cfg, obs_dim: int = 10, n_actions: int = 5) -> int:
     return flops_per_forward(sizes, 1) + fwd + backward + fwd + cfg.avg_k * fwd
 
 
-def matmul_reference(E: int = 100, B: int = 128, width: int = 64, repeats: int = 200) -> float:
-    """FLOP/s of torch.bmm at the learner's own shape ([E, B, 64] @ [E, 64, 64]): the attainable rate, so the
-    fastest of five timings (other load on a shared machine only ever slows a timing down)."""
+def matmul_reference(
+    E: int = 100, B: int = 128, width: int = 64, repeats: int = 200, threads: int | None = None
+) -> float:
+    """FLOP/s of torch.bmm at the learner's own shape ([E, B, 64] @ [E, 64, 64]) with `threads` torch threads
+    (None: as set): the attainable rate, so the fastest of five timings (other load on a shared machine only
+    ever slows a timing down)."""
+    if threads is not None:
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            return matmul_reference(E, B, width, repeats)
+        finally:
+            torch.set_num_threads(before)
     a, b = torch.randn(E, B, width), torch.randn(E, width, width)
     for _ in range(20):
         torch.bmm(a, b)
@@ -136,55 +146,72 @@ def sb3_rate(steps: int) -> float | None:
     return steps / (time.perf_counter() - t)
 
 
-def run_bench(quick: bool = False, as_json: bool = False, device: str = "cpu", seeds=(1, 10, 100)) -> dict:
+def run_bench(
+    quick: bool = False, as_json: bool = False, device: str = "cpu", seeds=(1, 10, 100), workers: int = 1
+) -> dict:
+    """The whole benchmark. E > 1 is measured in one process, then with `workers` processes; the FLOP
+    utilisation of a `workers`-process figure is against the matmul reference with as many threads."""
     from aqrr.envbench import benchmark_env
 
     steps = {1: 200, 10: 100, 100: 30} if quick else {1: 3000, 10: 1500, 100: 400}
-    reference = matmul_reference()
+    counts = sorted({1, workers})
+    reference = {w: matmul_reference(threads=w) for w in counts}
     results = []
     for name in ("ddqn", "aqrr"):
         for E in seeds:
-            n = steps.get(E, 200 if quick else 1000)
-            rate = learner_rate(
-                name, E, n, device, learning_starts=150 if quick else None, settle=50 if quick else 200
-            )
-            results.append({"preset": name, "seeds": E, "agent_updates_per_s": rate})
+            for w in sorted({min(w, E) for w in counts}):
+                n = steps.get(E, 200 if quick else 1000)
+                rate = learner_rate(
+                    name,
+                    E,
+                    n,
+                    device,
+                    learning_starts=150 if quick else None,
+                    settle=50 if quick else 200,
+                    workers=w,
+                )
+                results.append({"preset": name, "seeds": E, "workers": w, "agent_updates_per_s": rate})
     env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000, repeats=5)
     # Measured again at the end, keeping the higher: a reference slowed by load would flatter the utilisation.
-    reference = max(reference, matmul_reference())
+    reference = {w: max(reference[w], matmul_reference(threads=w)) for w in counts}
     for r in results:
         r["flops_per_update"] = update_flops(preset(r["preset"]))
-        r["flop_utilization"] = r["agent_updates_per_s"] * r["flops_per_update"] / reference
+        r["flop_utilization"] = r["agent_updates_per_s"] * r["flops_per_update"] / reference[r["workers"]]
         if not as_json:
             print(
-                f"{r['preset']:5s} E={r['seeds']:<4d} {r['agent_updates_per_s']:12,.0f} agent-updates/s   "
+                f"{r['preset']:5s} E={r['seeds']:<4d} workers={r['workers']}  "
+                f"{r['agent_updates_per_s']:12,.0f} agent-updates/s   "
                 f"FLOP utilisation {r['flop_utilization']:.1%}"
             )
     sb3 = sb3_rate(200 if quick else 2000)
     report = {
         "machine": machine(),
         "device": device,
-        "matmul_reference_flops": reference,
+        "matmul_reference_flops": reference[1],
+        "matmul_reference_flops_by_threads": {str(w): v for w, v in reference.items()},
         "results": results,
         "env_steps_per_s": env,
         "sb3_env_steps_per_s": sb3,
     }
-    by = {(r["preset"], r["seeds"]): r["agent_updates_per_s"] for r in results}
-    if ("aqrr", 100) in by:
-        if ("aqrr", 1) in by:
-            report["aqrr_e100_over_e1"] = by[("aqrr", 100)] / by[("aqrr", 1)]
-        if sb3:
-            report["aqrr_e100_over_sb3"] = by[("aqrr", 100)] / sb3
+    by = {(r["preset"], r["seeds"], r["workers"]): r["agent_updates_per_s"] for r in results}
+    for w in counts:
+        suffix = "" if w == 1 else f"_workers{w}"
+        if ("aqrr", 100, w) in by:
+            if ("aqrr", 1, 1) in by:
+                report[f"aqrr_e100{suffix}_over_e1"] = by[("aqrr", 100, w)] / by[("aqrr", 1, 1)]
+            if sb3:
+                report[f"aqrr_e100{suffix}_over_sb3"] = by[("aqrr", 100, w)] / sb3
     if as_json:
         print(json.dumps(report, indent=2))
     else:
         sb3_text = "not installed" if sb3 is None else f"{sb3:,.0f} env-steps/s"
+        refs = ", ".join(f"{v / 1e9:.1f} GFLOP/s ({w} thread{'s' * (w > 1)})" for w, v in reference.items())
         print(
-            f"matmul reference: {reference / 1e9:.1f} GFLOP/s; vector env (N=100, random): "
+            f"matmul reference: {refs}; vector env (N=100, random): "
             f"{env['env_steps_per_s']:,.0f} env-steps/s; SB3 DQN: {sb3_text}"
         )
-        for k in ("aqrr_e100_over_e1", "aqrr_e100_over_sb3"):
-            if k in report:
-                print(f"{k}: {report[k]:.1f}x")
+        for k, v in report.items():
+            if k.startswith("aqrr_e100"):
+                print(f"{k}: {v:.1f}x")
         print(f"machine: {report['machine']}")
     return report

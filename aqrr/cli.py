@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -141,13 +142,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="throughput benchmark (agent-updates/s, FLOP utilisation, env steps/s)",
         description="Measures agent-updates/s (one env step + one gradient step on a batch) "
         "for ddqn and aqrr at E = 1, 10, 100 seeds, a batched-matmul reference for FLOP "
-        "utilisation, the env's steps/s, and SB3 DQN when installed.",
+        "utilisation, the env's steps/s, and SB3 DQN when installed. E > 1 is measured with one "
+        "process and again with --workers processes (the matmul reference then uses as many threads).",
     )
     b.add_argument("--quick", action="store_true", help="fewer steps: under a minute")
     b.add_argument("--json", action="store_true", help="print the results as JSON")
     b.add_argument("--device", default="cpu")
     b.add_argument(
         "--seeds", type=_positive, nargs="*", default=[1, 10, 100], help="E values (default 1 10 100)"
+    )
+    b.add_argument(
+        "--workers",
+        type=_positive,
+        default=os.cpu_count() or 1,
+        help="worker processes for the second E > 1 measurement (default: the CPU count)",
     )
     return parser
 
@@ -221,7 +229,13 @@ def main(argv=None) -> int:
         else:
             from aqrr.bench import run_bench
 
-            run_bench(quick=args.quick, as_json=args.json, device=args.device, seeds=args.seeds)
+            run_bench(
+                quick=args.quick,
+                as_json=args.json,
+                device=args.device,
+                seeds=args.seeds,
+                workers=args.workers,
+            )
     except ConfigError as err:
         print(f"aqrr {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -657,9 +657,9 @@ def write_report(
     return path
 
 
-def _train_threads(study) -> str:
-    """The torch thread counts the train notebooks were run with (papermill records their parameters)."""
-    counts = sorted({str(r.notebook.get("parameters", {}).get("threads", "?")) for r in study.values()})
+def _train_parameter(study, name: str, default: str = "?") -> str:
+    """The values of a train-notebook parameter the stages were run with (papermill records them)."""
+    counts = sorted({str(r.notebook.get("parameters", {}).get(name, default)) for r in study.values()})
     return ", ".join(counts) or "?"
 
 
@@ -769,7 +769,9 @@ def _readme(
         "",
         f"Machine: {machine.get('cpu')}, {machine.get('cores')} cores, {machine.get('platform')}, Python "
         f"{machine.get('python')}, torch {machine.get('torch')}; torch threads in the train stages: "
-        f"{_train_threads(study)} (the `threads` parameter; 0 = torch's default).",
+        f"{_train_parameter(study, 'threads')} (the `threads` parameter; 0 = torch's default), worker "
+        f"processes: {_train_parameter(study, 'workers', '1')} (the `workers` parameter; the seeds are "
+        "split over them, which changes no result).",
         "",
         md_tm,
         "",
