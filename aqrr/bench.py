@@ -93,8 +93,8 @@ def learner_rate(
     workers: int = 1,
 ) -> float:
     """Agent-updates/s of `train` for preset `name` with E seeds, over `steps` lockstep steps after warm-up:
-    two runs from the same start, one `steps` longer; their difference is timed (runs are deterministic).
-    With `workers` > 1 both runs start their worker processes, so that cost cancels too."""
+    two runs from the same start, one `steps` longer; their difference is timed (runs are deterministic),
+    so start-up and warm-up cancel."""
     from aqrr.learner import train
 
     cfg = preset(name)
@@ -103,8 +103,11 @@ def learner_rate(
     # `settle` steps past learning_starts: every seed is learning (redistribution stores at episode end).
     warm = cfg.learning_starts + settle
     seeds = list(range(E))
-    if workers > 1:  # starts the worker server, which only the first sharded run would otherwise pay for
-        train(cfg, seeds, "fixed", device=device, progress=False, max_steps=1, workers=workers)
+    # A throwaway run first. In one process it pays the once-per-process costs (loading the compiled env
+    # kernels, torch's first calls), which would otherwise fall in the shorter run only and flatter the
+    # difference (by about 20% at E = 50). With workers it starts the worker server; both timed runs then
+    # start fresh workers, whose start-up costs cancel.
+    train(cfg, seeds, "fixed", device=device, progress=False, max_steps=20, workers=workers)
     t = time.perf_counter()
     r_warm = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm, workers=workers)
     t_warm = time.perf_counter() - t

@@ -304,10 +304,11 @@ def train(
         raise ConfigError("device 'cuda' requested but CUDA is not available; use --device cpu")
     if not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"workers must be an integer >= 1, got {workers!r}")
+    workers = min(workers, len(seeds))
     out = Path(out) if out is not None else None
     if resume and out is not None:
-        _check_resume_layout(out, min(workers, len(seeds)))
-    if min(workers, len(seeds)) > 1:
+        _check_resume_layout(out, workers)
+    if workers > 1:
         probe = make_env(env_id, 1, scenario, cfg)  # bad input fails here, before any worker starts
         dims = (int(np.prod(probe.single_observation_space.shape)), int(probe.single_action_space.n))
         shard_args = dict(
@@ -321,7 +322,7 @@ def train(
             stop_after_checkpoints=stop_after_checkpoints,
             max_steps=max_steps,
         )
-        return _train_sharded(seeds, out, min(workers, len(seeds)), dims, progress, shard_args)
+        return _train_sharded(seeds, out, workers, dims, progress, shard_args)
     env = make_env(env_id, len(seeds), scenario, cfg)
     obs_dim = int(np.prod(env.single_observation_space.shape))
     n_actions = int(env.single_action_space.n)
