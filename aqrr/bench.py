@@ -105,8 +105,8 @@ def learner_rate(
     seeds = list(range(E))
     # A throwaway run first. In one process it pays the once-per-process costs (loading the compiled env
     # kernels, torch's first calls), which would otherwise fall in the shorter run only and flatter the
-    # difference (by about 20% at E = 50). With workers it starts the worker server; both timed runs then
-    # start fresh workers, whose start-up costs cancel.
+    # difference (by about 40% for a fresh process at E = 50). With workers it starts the worker server;
+    # both timed runs then start fresh workers, whose start-up costs cancel.
     train(cfg, seeds, "fixed", device=device, progress=False, max_steps=20, workers=workers)
     t = time.perf_counter()
     r_warm = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm, workers=workers)

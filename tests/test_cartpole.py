@@ -1,9 +1,9 @@
 """The learner is not tied to the path-planning env: `ddqn` solves CartPole-v1 through gymnasium.make_vec.
 
-The budget (documented in docs/learner.md): 4 seeds x 500 episodes, ε decaying over 250 episodes, γ = 0.99
-(the paper's 0.6 is for path planning), Adam lr 5e-4, target sync every 250 gradient steps, a 50k buffer;
-everything else is the `ddqn` preset. About 0.4 M env steps in all; several minutes on this 2-core
-machine, hence `slow`.
+The budget (documented in docs/learner.md): 8 seeds x 500 episodes, ε decaying over 250 episodes, γ = 0.99
+(the paper's 0.6 is for path planning), Adam lr 5e-4, target sync every 250 gradient steps, a buffer that
+holds a whole training (250k); everything else is the `ddqn` preset. About 0.8 M env steps in all, on two
+worker processes; several minutes on this 2-core machine, hence `slow`.
 """
 
 import gymnasium as gym
@@ -17,7 +17,7 @@ from aqrr.nets import q_values
 
 CARTPOLE = preset("ddqn").replace(
     gamma=0.99, lr=5e-4, episodes=500, eps_decay_episodes=250, target_sync=250, max_episode_steps=500,
-    learning_starts=1000, buffer_size=50_000,
+    learning_starts=1000, buffer_size=250_000,
 )  # fmt: skip
 
 
@@ -48,6 +48,8 @@ def one_thread():
 
 @pytest.mark.slow
 def test_ddqn_solves_cartpole(one_thread):
-    result = train(CARTPOLE, [0, 1, 2, 3], env_id="CartPole-v1", progress=False)
-    returns = greedy_returns(result.weights, 4, episodes=10, seed=1000)
+    """Judged on the final weights, so DQN's late collapses count against it: the median training must
+    solve it (greedy return >= 475, gymnasium's threshold for CartPole-v1), not the best one."""
+    result = train(CARTPOLE, list(range(8)), env_id="CartPole-v1", progress=False, workers=2)
+    returns = greedy_returns(result.weights, 8, episodes=10, seed=1000)
     assert np.median(returns) >= 475, returns
