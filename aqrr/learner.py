@@ -14,6 +14,7 @@ import math
 import os
 import pickle
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -244,6 +245,11 @@ def check_seeds(seeds) -> list[int]:
     return seeds
 
 
+def _run_record(cfg: Config, seeds, scenario: str, env_id: str, device: str) -> dict:
+    """What defines a run: config.json, and what --resume checks a checkpoint against."""
+    return {"config": cfg.to_dict(), "seeds": seeds, "scenario": scenario, "env_id": env_id, "device": device}
+
+
 def _atomic_write(path: Path, write) -> None:
     tmp = path.with_name(path.name + ".tmp")
     write(tmp)
@@ -327,7 +333,7 @@ def train(
     obs_dim = int(np.prod(env.single_observation_space.shape))
     n_actions = int(env.single_action_space.n)
     E = len(seeds)
-    run = {"config": cfg.to_dict(), "seeds": seeds, "scenario": scenario, "env_id": env_id, "device": device}
+    run = _run_record(cfg, seeds, scenario, env_id, device)
     ckpt_path = out / "checkpoint.pt" if out is not None else None
 
     learner = Learner(cfg, seeds, obs_dim, n_actions, device)
@@ -503,8 +509,6 @@ def _shard_main(k: int, queue, threads: int, args: dict) -> None:
         # As bytes: a queue would pass tensors as shared-memory handles, which die with this process.
         queue.put(("done", k, pickle.dumps(result)))
     except BaseException as exc:  # sent to the parent, which re-raises it
-        import traceback
-
         queue.put(("error", k, (exc, traceback.format_exc())))
 
 
@@ -526,11 +530,7 @@ def _train_sharded(seeds, out, workers: int, dims, progress: bool, shard_args: d
     t0 = time.perf_counter()
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        run = {
-            "config": cfg.to_dict(),
-            "seeds": seeds,
-            **{k: shard_args[k] for k in ("scenario", "env_id", "device")},
-        }
+        run = _run_record(cfg, seeds, *(shard_args[k] for k in ("scenario", "env_id", "device")))
         _atomic_write(out / "config.json", lambda p: p.write_text(json.dumps(run, indent=2)))
     queue = ctx.Queue()
     procs = []

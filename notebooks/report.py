@@ -21,10 +21,11 @@
 # executed train notebook and `README.md` into `out`, and shows the main results here.
 
 # %%
+import os
 import time
 from pathlib import Path
 
-from IPython.display import Image, Markdown, display
+from IPython.display import Markdown, display
 
 from aqrr import report
 
@@ -59,6 +60,7 @@ for name in ("table2_fixed", "table3_random", "improvement_over_ddqn", "claims")
 # ## Figures
 
 # %%
+# Linked, not embedded: the PNGs are committed beside the report, and embedding them made this notebook's
+# HTML (out/notebooks/report.html) 2 MB of copies. The links are relative to that HTML, not to this notebook.
 for png in sorted(Path(out, "figures").glob("*.png")):
-    print(png.name)
-    display(Image(filename=str(png)))
+    display(Markdown(f"**{png.name}**\n\n![{png.stem}]({os.path.relpath(png, Path(out, 'notebooks'))})"))
