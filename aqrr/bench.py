@@ -118,6 +118,39 @@ def learner_rate(
     return updates / max(t_all - t_warm, 1e-9)
 
 
+def gradient_step_rate(name: str, E: int, steps: int, device: str = "cpu") -> float:
+    """Agent-updates/s of `Learner.learn` alone for preset `name` with E seeds: the gradient step (target
+    passes, loss, gradient, Adam, target sync) on one fixed batch, with all K snapshots in use: what
+    `learner_rate` would reach if the env, acting and replay sampling cost nothing. The median of five
+    timings of `steps` steps each."""
+    from aqrr.learner import Learner
+
+    cfg = preset(name)
+    learner = Learner(cfg, list(range(E)), obs_dim=10, n_actions=5, device=device)
+    learner.snap_count.fill_(cfg.avg_k)
+    g = torch.Generator().manual_seed(0)
+    B = cfg.batch_size
+    batch = {
+        "obs": torch.rand(E, B, 10, generator=g),
+        "next_obs": torch.rand(E, B, 10, generator=g),
+        "action": torch.randint(0, 5, (E, B), generator=g),
+        "reward": torch.rand(E, B, generator=g),
+        "discount": torch.full((E, B), cfg.gamma),
+    }
+    batch = {k: v.to(device) for k, v in batch.items()}
+    active = torch.ones(E, dtype=torch.bool, device=device)
+    for _ in range(3):
+        learner.learn(active, batch)
+    times = []
+    for _ in range(5):
+        t = time.perf_counter()
+        for _ in range(steps):
+            loss = learner.learn(active, batch)
+        float(loss.sum())  # waits for the device
+        times.append(time.perf_counter() - t)
+    return E * steps / sorted(times)[2]
+
+
 def sb3_rate(steps: int) -> float | None:
     """SB3 DQN env-steps/s on the same env, net, batch and update frequency, single seed; None if absent."""
     try:
@@ -174,9 +207,20 @@ def run_bench(
                     workers=w,
                 )
                 results.append({"preset": name, "seeds": E, "workers": w, "agent_updates_per_s": rate})
+    # The gradient step alone, as a bound on the loop: with w processes, w × its rate on E / w seeds each
+    # (two cores scaling perfectly).
+    step_only = []
+    if 100 in seeds:
+        for name in ("ddqn", "aqrr"):
+            for w in counts:
+                rate = w * gradient_step_rate(name, 100 // w, 3 if quick else 20, device)
+                step_only.append({"preset": name, "seeds": 100, "workers": w, "gradient_steps_per_s": rate})
     env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000, repeats=5)
     # Measured again at the end, keeping the higher: a reference slowed by load would flatter the utilisation.
     reference = {w: max(reference[w], matmul_reference(threads=w)) for w in counts}
+    for c in step_only:  # the gradient step's FLOPs: an agent-update's without acting
+        flops = update_flops(preset(c["preset"])) - flops_per_forward((10, *preset(c["preset"]).hidden, 5), 1)
+        c["flop_utilization"] = c["gradient_steps_per_s"] * flops / reference[c["workers"]]
     for r in results:
         r["flops_per_update"] = update_flops(preset(r["preset"]))
         r["flop_utilization"] = r["agent_updates_per_s"] * r["flops_per_update"] / reference[r["workers"]]
@@ -193,6 +237,7 @@ def run_bench(
         "matmul_reference_flops": reference[1],
         "matmul_reference_flops_by_threads": {str(w): v for w, v in reference.items()},
         "results": results,
+        "gradient_step_only": step_only,
         "env_steps_per_s": env,
         "sb3_env_steps_per_s": sb3,
     }
@@ -204,6 +249,13 @@ def run_bench(
                 report[f"aqrr_e100{suffix}_over_e1"] = by[("aqrr", 100, w)] / by[("aqrr", 1, 1)]
             if sb3:
                 report[f"aqrr_e100{suffix}_over_sb3"] = by[("aqrr", 100, w)] / sb3
+    for c in step_only:
+        if c["preset"] == "aqrr" and ("aqrr", 1, 1) in by:
+            suffix = "" if c["workers"] == 1 else f"_workers{c['workers']}"
+            e1 = by[("aqrr", 1, 1)]
+            report[f"aqrr_e100{suffix}_gradient_step_only_over_e1"] = c["gradient_steps_per_s"] / e1
+            if sb3:
+                report[f"aqrr_e100{suffix}_gradient_step_only_over_sb3"] = c["gradient_steps_per_s"] / sb3
     if as_json:
         print(json.dumps(report, indent=2))
     else:
@@ -213,6 +265,12 @@ def run_bench(
             f"matmul reference: {refs}; vector env (N=100, random): "
             f"{env['env_steps_per_s']:,.0f} env-steps/s; SB3 DQN: {sb3_text}"
         )
+        for c in step_only:
+            print(
+                f"{c['preset']:5s} E={c['seeds']:<4d} workers={c['workers']}  "
+                f"{c['gradient_steps_per_s']:12,.0f} gradient steps/s alone   "
+                f"FLOP utilisation {c['flop_utilization']:.1%}"
+            )
         for k, v in report.items():
             if k.startswith("aqrr_e100"):
                 print(f"{k}: {v:.1f}x")

@@ -143,7 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Measures agent-updates/s (one env step + one gradient step on a batch) "
         "for ddqn and aqrr at E = 1, 10, 100 seeds, a batched-matmul reference for FLOP "
         "utilisation, the env's steps/s, and SB3 DQN when installed. E > 1 is measured with one "
-        "process and again with --workers processes (the matmul reference then uses as many threads).",
+        "process and again with --workers processes (the matmul reference then uses as many threads). "
+        "At E = 100 it also times the gradient step alone, without env, acting or replay sampling: "
+        "what the loop would reach if those cost nothing.",
     )
     b.add_argument("--quick", action="store_true", help="fewer steps: under a minute")
     b.add_argument("--json", action="store_true", help="print the results as JSON")
