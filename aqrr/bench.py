@@ -72,15 +72,23 @@ def matmul_reference(
         finally:
             torch.set_num_threads(before)
     a, b = torch.randn(E, B, width), torch.randn(E, width, width)
-    for _ in range(20):
-        torch.bmm(a, b)
+    times = _timings(lambda: torch.bmm(a, b), warm=20, repeats=repeats)
+    return 2 * E * B * width * width * repeats / min(times)
+
+
+def _timings(step, warm: int, repeats: int) -> list[float]:
+    """Seconds for `repeats` calls of `step`, timed five times, after `warm` untimed calls."""
+    for _ in range(warm):
+        step()
     times = []
     for _ in range(5):
         t = time.perf_counter()
         for _ in range(repeats):
-            torch.bmm(a, b)
+            out = step()
+        if torch.is_tensor(out):
+            float(out.sum())  # waits for the device
         times.append(time.perf_counter() - t)
-    return 2 * E * B * width * width * repeats / min(times)
+    return times
 
 
 def learner_rate(
@@ -137,17 +145,11 @@ def gradient_step_rate(name: str, E: int, steps: int, device: str = "cpu") -> fl
         "reward": torch.rand(E, B, generator=g),
         "discount": torch.full((E, B), cfg.gamma),
     }
+    if cfg.selection == "classified":  # half of each batch from the obstacle pool
+        batch["from_obstacle_pool"] = (torch.arange(B) < B // 2).expand(E, B)
     batch = {k: v.to(device) for k, v in batch.items()}
     active = torch.ones(E, dtype=torch.bool, device=device)
-    for _ in range(3):
-        learner.learn(active, batch)
-    times = []
-    for _ in range(5):
-        t = time.perf_counter()
-        for _ in range(steps):
-            loss = learner.learn(active, batch)
-        float(loss.sum())  # waits for the device
-        times.append(time.perf_counter() - t)
+    times = _timings(lambda: learner.learn(active, batch), warm=3, repeats=steps)
     return E * steps / sorted(times)[2]
 
 

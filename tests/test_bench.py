@@ -1,7 +1,12 @@
-"""The benchmark's FLOP count, by hand (the benchmark itself is a command, never a timed test)."""
+"""The benchmark's FLOP count, by hand, and its timings running (the benchmark itself is a command, never a
+timed test)."""
 
-from aqrr.bench import update_flops
-from aqrr.config import preset
+import math
+
+import pytest
+
+from aqrr.bench import gradient_step_rate, update_flops
+from aqrr.config import PRESETS, preset
 
 
 def test_update_flops_by_hand():
@@ -12,3 +17,10 @@ def test_update_flops_by_hand():
     assert update_flops(preset("ddqn")) == act + forward + backward + forward + forward
     # aqrr averages K = 5 target snapshots: four more passes
     assert update_flops(preset("aqrr")) == update_flops(preset("ddqn")) + 4 * forward
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_gradient_step_timing_runs_every_preset(name):
+    # A smoke check (a rate is never asserted): the fixed batch must carry what each selection's learn reads,
+    # e.g. the classified pools' routing; ecms_ddqn once failed here for want of it.
+    assert math.isfinite(gradient_step_rate(name, E=2, steps=1))
