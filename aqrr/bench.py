@@ -127,7 +127,7 @@ def learner_rate(
 
 
 def gradient_step_rate(name: str, E: int, steps: int, device: str = "cpu") -> float:
-    """Agent-updates/s of `Learner.learn` alone for preset `name` with E seeds: the gradient step (target
+    """Gradient steps/s (summed over seeds) of `Learner.learn` alone for preset `name` with E seeds (target
     passes, loss, gradient, Adam, target sync) on one fixed batch, with all K snapshots in use: what
     `learner_rate` would reach if the env, acting and replay sampling cost nothing. The median of five
     timings of `steps` steps each."""
