@@ -47,15 +47,16 @@ def machine() -> str:
     return f"{m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads)"
 
 
-def update_flops(cfg, obs_dim: int = 10, n_actions: int = 5) -> int:
-    """FLOPs of one agent-update for one seed: act (1 row), online forward on s with its backward, online
-    forward on s' (the double-Q argmax), and the K target snapshots on s'. The backward counts the weight
-    gradients and the input gradients of every layer but the first (obs needs none)."""
+def update_flops(cfg, obs_dim: int = 10, n_actions: int = 5, acting: bool = True) -> int:
+    """FLOPs of one agent-update for one seed: act (1 row; left out with acting=False, for the gradient step
+    alone), online forward on s with its backward, online forward on s' (the double-Q argmax), and the K
+    target snapshots on s'. The backward counts the weight gradients and the input gradients of every layer
+    but the first (obs needs none)."""
     sizes = (obs_dim, *cfg.hidden, n_actions)
     B = cfg.batch_size
     fwd = flops_per_forward(sizes, B)
     backward = 2 * fwd - 2 * B * sizes[0] * sizes[1]
-    return flops_per_forward(sizes, 1) + fwd + backward + fwd + cfg.avg_k * fwd
+    return flops_per_forward(sizes, 1) * acting + fwd + backward + fwd + cfg.avg_k * fwd
 
 
 def matmul_reference(
@@ -220,8 +221,8 @@ def run_bench(
     env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000, repeats=5)
     # Measured again at the end, keeping the higher: a reference slowed by load would flatter the utilisation.
     reference = {w: max(reference[w], matmul_reference(threads=w)) for w in counts}
-    for c in step_only:  # the gradient step's FLOPs: an agent-update's without acting
-        flops = update_flops(preset(c["preset"])) - flops_per_forward((10, *preset(c["preset"]).hidden, 5), 1)
+    for c in step_only:
+        flops = update_flops(preset(c["preset"]), acting=False)
         c["flop_utilization"] = c["gradient_steps_per_s"] * flops / reference[c["workers"]]
     for r in results:
         r["flops_per_update"] = update_flops(preset(r["preset"]))
@@ -244,20 +245,15 @@ def run_bench(
         "sb3_env_steps_per_s": sb3,
     }
     by = {(r["preset"], r["seeds"], r["workers"]): r["agent_updates_per_s"] for r in results}
+    step_by = {(c["preset"], c["workers"]): c["gradient_steps_per_s"] for c in step_only}
+    e1 = by.get(("aqrr", 1, 1))
     for w in counts:
         suffix = "" if w == 1 else f"_workers{w}"
-        if ("aqrr", 100, w) in by:
-            if ("aqrr", 1, 1) in by:
-                report[f"aqrr_e100{suffix}_over_e1"] = by[("aqrr", 100, w)] / by[("aqrr", 1, 1)]
-            if sb3:
-                report[f"aqrr_e100{suffix}_over_sb3"] = by[("aqrr", 100, w)] / sb3
-    for c in step_only:
-        if c["preset"] == "aqrr" and ("aqrr", 1, 1) in by:
-            suffix = "" if c["workers"] == 1 else f"_workers{c['workers']}"
-            e1 = by[("aqrr", 1, 1)]
-            report[f"aqrr_e100{suffix}_gradient_step_only_over_e1"] = c["gradient_steps_per_s"] / e1
-            if sb3:
-                report[f"aqrr_e100{suffix}_gradient_step_only_over_sb3"] = c["gradient_steps_per_s"] / sb3
+        for kind, rate in (("", by.get(("aqrr", 100, w))), ("_gradient_step_only", step_by.get(("aqrr", w)))):
+            if rate is not None and e1:
+                report[f"aqrr_e100{suffix}{kind}_over_e1"] = rate / e1
+            if rate is not None and sb3:
+                report[f"aqrr_e100{suffix}{kind}_over_sb3"] = rate / sb3
     if as_json:
         print(json.dumps(report, indent=2))
     else:

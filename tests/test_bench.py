@@ -17,6 +17,8 @@ def test_update_flops_by_hand():
     assert update_flops(preset("ddqn")) == act + forward + backward + forward + forward
     # aqrr averages K = 5 target snapshots: four more passes
     assert update_flops(preset("aqrr")) == update_flops(preset("ddqn")) + 4 * forward
+    # the gradient step alone: the same without acting's one-row forward
+    assert update_flops(preset("aqrr"), acting=False) == update_flops(preset("aqrr")) - act
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
