@@ -47,16 +47,28 @@ def machine() -> str:
     return f"{m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads)"
 
 
-def update_flops(cfg, obs_dim: int = 10, n_actions: int = 5, acting: bool = True) -> int:
+def update_flops(
+    cfg, obs_dim: int = 10, n_actions: int = 5, acting: bool = True, cache_rows: float | None = None
+) -> int:
     """FLOPs of one agent-update for one seed: act (1 row; left out with acting=False, for the gradient step
     alone), online forward on s with its backward, online forward on s' (the double-Q argmax), and the K
-    target snapshots on s'. The backward counts the weight gradients and the input gradients of every layer
-    but the first (obs needs none)."""
+    target snapshots' passes. The backward counts the weight gradients and the input gradients of every
+    layer but the first (obs needs none).
+
+    Without the target cache the snapshots run on the batch's s' (K passes of B rows). With it they run on
+    what the cache evaluated instead, `cache_rows` net-rows per update as the learner counted them
+    (Learner.cache_rows): how many depends on how full replay was, so it is measured, not assumed."""
     sizes = (obs_dim, *cfg.hidden, n_actions)
     B = cfg.batch_size
     fwd = flops_per_forward(sizes, B)
     backward = 2 * fwd - 2 * B * sizes[0] * sizes[1]
-    return flops_per_forward(sizes, 1) * acting + fwd + backward + fwd + cfg.avg_k * fwd
+    if cfg.target_cache:
+        if cache_rows is None:
+            raise ValueError("with the target cache, pass the measured cache_rows per update")
+        targets = flops_per_forward(sizes, 1) * cache_rows
+    else:
+        targets = cfg.avg_k * fwd
+    return round(flops_per_forward(sizes, 1) * acting + fwd + backward + fwd + targets)
 
 
 def matmul_reference(
@@ -101,9 +113,9 @@ def learner_rate(
     settle: int = 200,
     workers: int = 1,
 ) -> float:
-    """Agent-updates/s of `train` for preset `name` with E seeds, over `steps` lockstep steps after warm-up:
-    two runs from the same start, one `steps` longer; their difference is timed (runs are deterministic),
-    so start-up and warm-up cancel."""
+    """(agent-updates/s, target-cache net-rows per update) of `train` for preset `name` with E seeds, over
+    `steps` lockstep steps after warm-up: two runs from the same start, one `steps` longer; their difference
+    is timed (runs are deterministic), so start-up and warm-up cancel."""
     from aqrr.learner import train
 
     cfg = preset(name)
@@ -124,19 +136,26 @@ def learner_rate(
     r_all = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm + steps, workers=workers)
     t_all = time.perf_counter() - t
     updates = r_all.metrics["gradient_steps"] - r_warm.metrics["gradient_steps"]
-    return updates / max(t_all - t_warm, 1e-9)
+    cache_rows = r_all.metrics["target_cache_rows"] - r_warm.metrics["target_cache_rows"]
+    return updates / max(t_all - t_warm, 1e-9), cache_rows / max(updates, 1)
 
 
-def gradient_step_rate(name: str, E: int, steps: int, device: str = "cpu") -> float:
-    """Gradient steps/s (summed over seeds) of `Learner.learn` alone for preset `name` with E seeds (target
-    passes, loss, gradient, Adam, target sync) on one fixed batch, with all K snapshots in use: what
-    `learner_rate` would reach if the env, acting and replay sampling cost nothing. The median of five
-    timings of `steps` steps each."""
+def gradient_step_rate(
+    name: str, E: int, steps: int, device: str = "cpu", replay_fill: int = 1000
+) -> tuple[float, float]:
+    """(gradient steps/s summed over seeds, target-cache net-rows per step) of `Learner.learn` alone for
+    preset `name` with E seeds (target passes, loss, gradient, Adam, target sync and the cache's refresh at
+    a sync) on one fixed batch, with all K snapshots in use: what `learner_rate` would reach if the env,
+    acting, storing and replay sampling cost nothing. Replay holds `replay_fill` transitions per seed, for
+    the cache's refresh to cover: about what it holds during learner_rate's timed steps. The median of
+    five timings of `steps` steps each."""
     from aqrr.learner import Learner
 
     cfg = preset(name)
     learner = Learner(cfg, list(range(E)), obs_dim=10, n_actions=5, device=device)
     learner.snap_count.fill_(cfg.avg_k)
+    for ring in learner.replay.pools:
+        ring.size[:] = min(replay_fill, ring.capacity)
     g = torch.Generator().manual_seed(0)
     B = cfg.batch_size
     batch = {
@@ -148,10 +167,12 @@ def gradient_step_rate(name: str, E: int, steps: int, device: str = "cpu") -> fl
     }
     if cfg.selection == "classified":  # half of each batch from the obstacle pool
         batch["from_obstacle_pool"] = (torch.arange(B) < B // 2).expand(E, B)
+    if cfg.target_cache:  # as sampled from the cache
+        batch["next_q"] = learner.snapshot_q(batch["next_obs"]).transpose(1, 2)
     batch = {k: v.to(device) for k, v in batch.items()}
     active = torch.ones(E, dtype=torch.bool, device=device)
     times = _timings(lambda: learner.learn(active, batch), warm=3, repeats=steps)
-    return E * steps / sorted(times)[2]
+    return E * steps / sorted(times)[2], learner.cache_rows / (E * (3 + 5 * steps))
 
 
 def sb3_rate(steps: int) -> float | None:
@@ -200,7 +221,7 @@ def run_bench(
         for E in seeds:
             for w in sorted({min(w, E) for w in counts}):
                 n = steps.get(E, 200 if quick else 1000)
-                rate = learner_rate(
+                rate, cache_rows = learner_rate(
                     name,
                     E,
                     n,
@@ -209,23 +230,41 @@ def run_bench(
                     settle=50 if quick else 200,
                     workers=w,
                 )
-                results.append({"preset": name, "seeds": E, "workers": w, "agent_updates_per_s": rate})
+                results.append(
+                    {
+                        "preset": name,
+                        "seeds": E,
+                        "workers": w,
+                        "agent_updates_per_s": rate,
+                        "target_cache_rows_per_update": cache_rows,
+                    }
+                )
     # The gradient step alone, as a bound on the loop: with w processes, w × its rate on E / w seeds each
     # (two cores scaling perfectly).
     step_only = []
     if 100 in seeds:
         for name in ("ddqn", "aqrr"):
             for w in counts:
-                rate = w * gradient_step_rate(name, 100 // w, 3 if quick else 20, device)
-                step_only.append({"preset": name, "seeds": 100, "workers": w, "gradient_steps_per_s": rate})
+                rate, cache_rows = gradient_step_rate(name, 100 // w, 3 if quick else 20, device)
+                step_only.append(
+                    {
+                        "preset": name,
+                        "seeds": 100,
+                        "workers": w,
+                        "gradient_steps_per_s": w * rate,
+                        "target_cache_rows_per_update": cache_rows,
+                    }
+                )
     env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000, repeats=5)
     # Measured again at the end, keeping the higher: a reference slowed by load would flatter the utilisation.
     reference = {w: max(reference[w], matmul_reference(threads=w)) for w in counts}
     for c in step_only:
-        flops = update_flops(preset(c["preset"]), acting=False)
+        flops = update_flops(preset(c["preset"]), acting=False, cache_rows=c["target_cache_rows_per_update"])
         c["flop_utilization"] = c["gradient_steps_per_s"] * flops / reference[c["workers"]]
     for r in results:
-        r["flops_per_update"] = update_flops(preset(r["preset"]))
+        r["flops_per_update"] = update_flops(
+            preset(r["preset"]), cache_rows=r["target_cache_rows_per_update"]
+        )
         r["flop_utilization"] = r["agent_updates_per_s"] * r["flops_per_update"] / reference[r["workers"]]
         if not as_json:
             print(

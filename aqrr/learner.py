@@ -72,7 +72,10 @@ class Learner:
         self.snap_count = torch.ones(E, dtype=torch.long, device=device)
         self.grad_steps = torch.zeros(E, dtype=torch.long, device=device)
         self.opt = StackedAdam([self.flat], cfg.lr)
-        self.replay = Replay(cfg, E, obs_dim, device)
+        self.replay = Replay(cfg, E, obs_dim, device, (K, n_actions) if cfg.target_cache else None)
+        # Net-rows evaluated to keep the target cache (one row through one snapshot counts 1): for the bench's
+        # FLOP count, since the cache's cost depends on how full replay is.
+        self.cache_rows = 0
         self.streams = SeedStreams(seeds, self.device)
         self.n_actions = n_actions
         # Seeds per chunk of an update: on a CPU a chunk's activations (K + 1 nets on s', one on s) fit in
@@ -103,27 +106,73 @@ class Learner:
     # `rows` selects the seeds taking part: a long tensor of seed indices, a slice (one chunk of `learn`), or
     # None for all; the batch holds those seeds' rows, in that order.
     @torch.no_grad()
-    def averaged_target(self, next_obs: torch.Tensor, next_action: torch.Tensor, rows=None) -> torch.Tensor:
-        """Q̂(s', a') averaged over each seed's valid snapshots (Formula 5); K = 1 is the plain target net."""
+    def snapshot_q(self, next_obs: torch.Tensor, rows=None) -> torch.Tensor:
+        """Q [E', K, B, A] of each seed's K snapshots (valid or not) for its observations [E', B, D]."""
         E, B, D = next_obs.shape
         K = self.cfg.avg_k
         snaps = self.snap_flat if rows is None else self.snap_flat[rows]
-        count = self.snap_count if rows is None else self.snap_count[rows]
         x1 = with_ones(next_obs)[:, None].expand(E, K, B, D + 1).reshape(E * K, B, D + 1)
-        q = forward(snaps.reshape(E * K, -1), self.sizes, x1).view(E, K, B, -1)
-        q = q.gather(3, next_action[:, None, :, None].expand(E, K, B, 1))[..., 0]
+        return forward(snaps.reshape(E * K, -1), self.sizes, x1).view(E, K, B, -1)
+
+    @torch.no_grad()
+    def averaged_target(
+        self, next_obs: torch.Tensor, next_action: torch.Tensor, rows=None, next_q: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Q̂(s', a') averaged over each seed's valid snapshots (Formula 5); K = 1 is the plain target net.
+        `next_q` [E', B, K, A] are the snapshots' Q-values from the target cache; None computes them."""
+        E, B, _ = next_obs.shape
+        K = self.cfg.avg_k
+        q = self.snapshot_q(next_obs, rows) if next_q is None else next_q.transpose(1, 2)
+        # contiguous: the weighted sum below then adds in the same order on both paths, bit for bit.
+        q = q.gather(3, next_action[:, None, :, None].expand(E, K, B, 1))[..., 0].contiguous()
+        count = self.snap_count if rows is None else self.snap_count[rows]
         n_valid = count.clamp_max(K)
         weight = (torch.arange(K, device=self.device)[None, :] < n_valid[:, None]) / n_valid[:, None]
         return (q * weight[:, :, None]).sum(1)
 
     @torch.no_grad()
     def target(self, batch: dict[str, torch.Tensor], rows=None) -> torch.Tensor:
-        """Double-Q: y = R + discount · Q̂(s', argmax_a Q_online(s', a)), discount = γ^m (1 − terminated)."""
+        """Double-Q: y = R + discount · Q̂(s', argmax_a Q_online(s', a)), discount = γ^m (1 − terminated).
+        A batch sampled with the target cache carries the snapshots' Q-values as "next_q"."""
         online = self.flat if rows is None else self.flat[rows]
         next_action = forward(online, self.sizes, with_ones(batch["next_obs"])).argmax(-1)
         return batch["reward"] + batch["discount"] * self.averaged_target(
-            batch["next_obs"], next_action, rows
+            batch["next_obs"], next_action, rows, batch.get("next_q")
         )
+
+    # --- the target cache ----------------------------------------------------------------------------
+    # Snapshots are frozen, so each one's Q of a stored s' never changes: the cache computes it once, when the
+    # transition is stored (under all K snapshots) or when a snapshot is taken (that snapshot, over everything
+    # stored), instead of K forward passes on every batch. forward() makes a row's result independent of the
+    # batch it is computed in, so cached and uncached targets agree bit for bit on the CPU.
+    @torch.no_grad()
+    def store(self, e_idx: np.ndarray, batch: dict[str, np.ndarray]) -> None:
+        """Add released transitions (seed-major) to replay, with their cached snapshot Q-values."""
+        for ring, e, slot in self.replay.add(e_idx, batch):
+            if self.cfg.target_cache and len(e):
+                self._cache_new(ring, e, slot)
+
+    def _cache_new(self, ring, e: np.ndarray, slot: np.ndarray) -> None:
+        seeds, start, counts = np.unique(e, return_index=True, return_counts=True)
+        # [seeds, most written by one seed]; a seed with fewer repeats its last slot (same value, same place).
+        pos = start[:, None] + np.minimum(np.arange(counts.max())[None, :], counts[:, None] - 1)
+        seeds_t = torch.from_numpy(seeds).to(self.device)
+        slots_t = torch.from_numpy(slot[pos]).to(self.device)
+        x = ring.data["next_obs"][seeds_t[:, None], slots_t]
+        ring.data["next_q"][seeds_t[:, None], slots_t] = self.snapshot_q(x, seeds_t).transpose(1, 2)
+        self.cache_rows += self.cfg.avg_k * len(e)
+
+    def _refresh_cache(self, e: torch.Tensor, k: torch.Tensor, block: int = 2048) -> None:
+        """Snapshot k[i] of seed e[i] is new: its Q over all of the seed's stored next states."""
+        for ring in self.replay.pools:
+            size = ring.size[e.cpu().numpy()]
+            n = int(size.max())
+            self.cache_rows += int(size.sum())
+            for lo in range(0, n, block):
+                slots = torch.arange(lo, min(lo + block, n), device=self.device)
+                x1 = with_ones(ring.data["next_obs"][e[:, None], slots])
+                q = forward(self.snap_flat[e, k], self.sizes, x1)
+                ring.data["next_q"][e[:, None], slots, k[:, None]] = q
 
     # --- learning ------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -177,8 +226,11 @@ class Learner:
         e = torch.nonzero(due).flatten()
         if len(e) == 0:
             return
-        self.snap_flat[e, self.snap_count[e] % self.cfg.avg_k] = self.flat[e]
+        k = self.snap_count[e] % self.cfg.avg_k
+        self.snap_flat[e, k] = self.flat[e]
         self.snap_count[e] += 1
+        if self.cfg.target_cache:
+            self._refresh_cache(e, k)
 
     def weights(self) -> list[torch.Tensor]:
         return unflatten(self.flat.clone(), self.sizes)
@@ -192,6 +244,7 @@ class Learner:
             "opt": self.opt.state_dict(),
             "replay": self.replay.state_dict(),
             "streams": self.streams.state_dict(),
+            "cache_rows": self.cache_rows,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -202,6 +255,7 @@ class Learner:
         self.opt.load_state_dict(state["opt"])
         self.replay.load_state_dict(state["replay"])
         self.streams.load_state_dict(state["streams"])
+        self.cache_rows = state["cache_rows"]
 
 
 # --- the training loop -----------------------------------------------------------------------------
@@ -403,7 +457,7 @@ def train(
         )
         stager.push(live, obs, action, reward, next_obs, terminated, obstacle)
         ended = live & done
-        learner.replay.add(*stager.release(ended))
+        learner.store(*stager.release(ended))
 
         loop.ep_return[live] += reward[live]
         loop.ep_steps[live] += 1
@@ -453,7 +507,9 @@ def train(
     loop.elapsed = time.perf_counter() - t0
     episodes = pd.DataFrame(loop.rows, columns=list(EPISODE_COLUMNS)).sort_values(["seed", "episode"])
     episodes = episodes.reset_index(drop=True)
-    metrics = summarise(episodes, loop.elapsed, loop.global_step, int(learner.grad_steps.sum()), E)
+    metrics = summarise(
+        episodes, loop.elapsed, loop.global_step, int(learner.grad_steps.sum()), E, learner.cache_rows
+    )
     weights = learner.weights()
     # In seed order (then episode), not in the order the episodes ended, which depends on the batch.
     traces = sorted(loop.traces, key=lambda t: (seeds.index(t["seed"]), t["episode"]))
@@ -591,6 +647,7 @@ def _train_sharded(seeds, out, workers: int, dims, progress: bool, shard_args: d
         max(r.metrics["lockstep_steps"] for r in parts),
         sum(r.metrics["gradient_steps"] for r in parts),
         len(seeds),
+        sum(r.metrics["target_cache_rows"] for r in parts),
     )
     if out is not None:
         _write_outputs(out, episodes, weights, traces, metrics, seeds, cfg, *dims)
@@ -634,7 +691,7 @@ def _episode_row(
 
 
 def summarise(
-    episodes: pd.DataFrame, elapsed: float, lockstep_steps: int, gradient_steps: int, E: int
+    episodes: pd.DataFrame, elapsed: float, lockstep_steps: int, gradient_steps: int, E: int, cache_rows: int
 ) -> dict:
     last = episodes[episodes["episode"] >= episodes["episode"].max() - 9]
     return {
@@ -645,6 +702,7 @@ def summarise(
         "lockstep_steps": lockstep_steps,
         "env_steps": int(episodes["steps"].sum()),
         "gradient_steps": gradient_steps,
+        "target_cache_rows": cache_rows,
         "last10_return_mean": float(last["return"].mean()),
         "last10_steps_mean": float(last["steps"].mean()),
         "last10_reward_per_step_mean": float((last["return"] / last["steps"]).mean()),

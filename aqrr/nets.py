@@ -79,7 +79,15 @@ def forward(flat: torch.Tensor, sizes: tuple[int, ...], x1: torch.Tensor) -> tor
 
     q_values without autograd and with bias and ReLU applied in place on each layer's fresh output. Callers
     pass a few seeds at a time so that the activations stay in cache: at E = 100, allocating and streaming
-    whole [E·K, B, 64] tensors was most of an update's time."""
+    whole [E·K, B, 64] tensors was most of an update's time.
+
+    One row is computed as two: torch's CPU bmm sends a single row to a matrix-vector kernel, whose rounding
+    differs in the last bit. With that, a row's Q at the study's layer sizes is bitwise the same whichever
+    batch it is computed in (tested), so the learner's target cache holds exactly what the uncached target
+    computes. Tiny products (rows × in × out under a few hundred, toy nets only) take yet another kernel and
+    may differ in the last bit."""
+    if x1.shape[1] == 1:
+        return forward(flat, sizes, x1.expand(-1, 2, -1))[:, :1]
     params = unflatten(flat, sizes)
     h = torch.bmm(x1, _first_layer(flat, sizes))
     for i in range(1, len(params) // 2):

@@ -112,9 +112,13 @@ class EpisodeStager:
 
 
 class Ring:
-    """Per-seed FIFO ring buffers [E, capacity, ...] on the learner's device."""
+    """Per-seed FIFO ring buffers [E, capacity, ...] on the learner's device.
 
-    def __init__(self, n_envs: int, capacity: int, obs_dim: int, device="cpu"):
+    With `next_q_shape` (K, A) a ring also holds the field "next_q" [E, capacity, K, A]: the Q-values of each
+    stored next_obs under the learner's K target snapshots, which the learner writes (see
+    Learner.store and Learner._sync); `add` leaves it alone."""
+
+    def __init__(self, n_envs: int, capacity: int, obs_dim: int, device="cpu", next_q_shape=None):
         E, C = n_envs, capacity
         self.capacity = C
         self.data = {
@@ -125,14 +129,17 @@ class Ring:
             "discount": torch.zeros(E, C, device=device),
             "obstacle": torch.zeros(E, C, dtype=torch.bool, device=device),
         }
+        if next_q_shape is not None:
+            self.data["next_q"] = torch.zeros(E, C, *next_q_shape, device=device)
         self.ptr = np.zeros(E, np.int64)
         self.size = np.zeros(E, np.int64)
 
-    def add(self, e_idx: np.ndarray, batch: dict[str, np.ndarray]) -> None:
+    def add(self, e_idx: np.ndarray, batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Append transitions; e_idx must be seed-major (sorted). Of more than `capacity` new transitions for
-        one seed only the newest are kept, so no slot is written twice in one call."""
+        one seed only the newest are kept, so no slot is written twice in one call. Returns the (seed, slot)
+        pairs written, seed-major."""
         if len(e_idx) == 0:
-            return
+            return e_idx, e_idx
         counts = np.bincount(e_idx, minlength=len(self.ptr))
         rank = np.arange(len(e_idx)) - (np.cumsum(counts) - counts)[e_idx]
         keep = rank >= counts[e_idx] - self.capacity
@@ -140,10 +147,12 @@ class Ring:
         slot = (self.ptr[e] + rank) % self.capacity
         device = self.data["obs"].device
         ti = (torch.from_numpy(e).to(device), torch.from_numpy(slot).to(device))
-        for name, store in self.data.items():
+        for name in FIELDS:
+            store = self.data[name]
             store[ti] = torch.from_numpy(np.ascontiguousarray(batch[name][keep])).to(device, store.dtype)
         self.ptr = (self.ptr + counts) % self.capacity
         self.size = np.minimum(self.size + counts, self.capacity)
+        return e, slot
 
     def uniform(self, u: torch.Tensor, rows=None) -> torch.Tensor:
         """[E', n] slots drawn uniformly with replacement from the stored transitions of each seed in `rows`
@@ -195,29 +204,34 @@ def reward_prioritized(rewards: torch.Tensor, batch: int, top_h: float, keys: to
 class Replay:
     """The learner's view of replay: store released transitions, and sample a batch by the config's rule."""
 
-    def __init__(self, cfg, n_envs: int, obs_dim: int, device="cpu"):
+    def __init__(self, cfg, n_envs: int, obs_dim: int, device="cpu", next_q_shape=None):
+        """`next_q_shape` (K, A): the pools keep the learner's target cache (see Ring)."""
         self.cfg = cfg
         self.classified = cfg.selection == "classified"
         if self.classified:
             # ECMS-DDQN: obstacle-related transitions and the rest in two pools, half the capacity each, so
             # that every variant stores the same amount of experience (our choice).
             half = max(cfg.buffer_size // 2, cfg.batch_size)
-            self.pools = [Ring(n_envs, half, obs_dim, device), Ring(n_envs, half, obs_dim, device)]
+            self.pools = [Ring(n_envs, half, obs_dim, device, next_q_shape) for _ in range(2)]
             self.pool_loss = torch.ones(2, n_envs, dtype=torch.float64, device=device)
         else:
-            self.pools = [Ring(n_envs, cfg.buffer_size, obs_dim, device)]
+            self.pools = [Ring(n_envs, cfg.buffer_size, obs_dim, device, next_q_shape)]
 
     @property
     def size(self) -> np.ndarray:
         return sum(p.size for p in self.pools)
 
-    def add(self, e_idx: np.ndarray, batch: dict[str, np.ndarray]) -> None:
+    def add(
+        self, e_idx: np.ndarray, batch: dict[str, np.ndarray]
+    ) -> list[tuple[Ring, np.ndarray, np.ndarray]]:
+        """Store transitions; returns (pool, seeds, slots) of what each pool wrote."""
         if not self.classified:
-            self.pools[0].add(e_idx, batch)
-            return
+            return [(self.pools[0], *self.pools[0].add(e_idx, batch))]
+        written = []
         for pool, want in zip(self.pools, (True, False), strict=True):
             sel = batch["obstacle"] == want
-            pool.add(e_idx[sel], {k: v[sel] for k, v in batch.items()})
+            written.append((pool, *pool.add(e_idx[sel], {k: v[sel] for k, v in batch.items()})))
+        return written
 
     def obstacle_share(self) -> torch.Tensor:
         """ECMS rule (our reading of 'updated through the training loss'): the obstacle pool's share of a

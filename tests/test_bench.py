@@ -3,7 +3,9 @@ timed test)."""
 
 import math
 
+import numpy as np
 import pytest
+import torch
 
 from aqrr.bench import gradient_step_rate, update_flops
 from aqrr.config import PRESETS, preset
@@ -12,17 +14,50 @@ from aqrr.config import PRESETS, preset
 def test_update_flops_by_hand():
     forward = 2 * 128 * (10 * 64 + 64 * 64 + 64 * 5)  # one pass over a batch of 128
     backward = 2 * forward - 2 * 128 * 10 * 64  # weight and input gradients, none for the observations
-    act = 2 * 1 * (10 * 64 + 64 * 64 + 64 * 5)
+    act = 2 * 1 * (10 * 64 + 64 * 64 + 64 * 5)  # = one row through one net
+    ddqn, aqrr = (preset(n).replace(target_cache=False) for n in ("ddqn", "aqrr"))
     # ddqn: act + online forward + backward + online on s' (argmax) + one target pass
-    assert update_flops(preset("ddqn")) == act + forward + backward + forward + forward
+    assert update_flops(ddqn) == act + forward + backward + forward + forward
     # aqrr averages K = 5 target snapshots: four more passes
-    assert update_flops(preset("aqrr")) == update_flops(preset("ddqn")) + 4 * forward
+    assert update_flops(aqrr) == update_flops(ddqn) + 4 * forward
     # the gradient step alone: the same without acting's one-row forward
-    assert update_flops(preset("aqrr"), acting=False) == update_flops(preset("aqrr")) - act
+    assert update_flops(aqrr, acting=False) == update_flops(aqrr) - act
+    # with the target cache, the K passes over the batch become the rows the cache evaluated
+    assert update_flops(preset("aqrr"), cache_rows=30) == update_flops(aqrr) - 5 * forward + 30 * act
+    with pytest.raises(ValueError, match="cache_rows"):
+        update_flops(preset("aqrr"))
+
+
+def test_cache_rows_counted_per_stored_transition_and_snapshot_refresh():
+    """The count behind the cached FLOPs: K rows per stored transition, and a seed's whole fill per sync."""
+    from aqrr.learner import Learner
+
+    cfg = preset("aqrr").replace(avg_k=3, batch_size=4, buffer_size=50, learning_starts=4, target_sync=2)
+    learner = Learner(cfg, [0, 1], obs_dim=10, n_actions=5)
+    n = 7  # transitions per seed
+    e_idx = np.repeat([0, 1], n)
+    learner.store(
+        e_idx,
+        {
+            "obs": np.zeros((2 * n, 10), np.float32),
+            "action": np.zeros(2 * n, np.int64),
+            "reward": np.zeros(2 * n, np.float32),
+            "next_obs": np.ones((2 * n, 10), np.float32),
+            "discount": np.zeros(2 * n, np.float32),
+            "obstacle": np.zeros(2 * n, bool),
+        },
+    )
+    assert learner.cache_rows == 3 * 2 * n
+    active = torch.tensor([True, False])
+    learner.learn(active)
+    assert learner.cache_rows == 3 * 2 * n  # no sync yet
+    learner.learn(active)  # seed 0's second step: a sync, which refreshes its 7 stored rows only
+    assert learner.cache_rows == 3 * 2 * n + n
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
 def test_gradient_step_timing_runs_every_preset(name):
     # A smoke check (a rate is never asserted): the fixed batch must carry what each selection's learn reads,
     # e.g. the classified pools' routing; ecms_ddqn once failed here for want of it.
-    assert math.isfinite(gradient_step_rate(name, E=2, steps=1))
+    rate, cache_rows = gradient_step_rate(name, E=2, steps=1)
+    assert math.isfinite(rate) and cache_rows == 0  # 8 steps, no sync yet

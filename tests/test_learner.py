@@ -304,3 +304,71 @@ def test_package_exports_the_learner_api():
 
     assert aqrr.PRESETS["aqrr"].avg_k == 5 and aqrr.train is train
     assert isinstance(aqrr.Config(), Config)
+
+
+# --- the target cache --------------------------------------------------------------------------------
+
+
+def test_a_row_gets_the_same_q_alone_as_inside_a_batch():
+    """forward() computes a lone row as two, so a row's Q is bitwise independent of its batch: the property
+    the target cache rests on (torch's CPU bmm rounds a single row differently)."""
+    sizes = (10, 64, 64, 5)
+    flat = flatten(init_params(range(6), sizes))
+    x = with_ones(torch.rand(6, 300, 10, generator=torch.Generator().manual_seed(0)))
+    whole = forward(flat, sizes, x)
+    for rows in (slice(0, 1), slice(7, 9), slice(10, 138), slice(299, 300)):
+        assert torch.equal(forward(flat, sizes, x[:, rows]), whole[:, rows])
+
+
+def _cache_holds_every_snapshot_q(learner):
+    """Every stored slot's cached Q equals its snapshots' Q computed now, bit for bit."""
+    for ring in learner.replay.pools:
+        for e in range(len(ring.size)):
+            n = int(ring.size[e])
+            if n == 0:
+                continue
+            fresh = learner.snapshot_q(ring.data["next_obs"][e : e + 1, :n], torch.tensor([e]))[0]
+            assert torch.equal(ring.data["next_q"][e, :n], fresh.transpose(0, 1))
+
+
+@pytest.mark.parametrize("name", ["aqrr", "ecms_ddqn"])
+def test_target_cache_stays_equal_to_the_snapshots(name):
+    """Slots are overwritten (the buffer of 40 wraps many times) and snapshots turn over every few steps;
+    ecms_ddqn keeps a cache in each of its two pools."""
+    # The study's net (10-64-64-5), at which a row's Q does not depend on its batch (see nets.forward).
+    cfg = PRESETS[name].replace(avg_k=3, learning_starts=16, batch_size=8, buffer_size=40, target_sync=5)
+    learner = Learner(cfg, [0, 1, 2], obs_dim=10, n_actions=5)
+    g = np.random.default_rng(0)
+    active = torch.ones(3, dtype=torch.bool)
+    for step in range(120):
+        n = g.integers(0, 4, size=3)  # 0..3 transitions per seed and step, as at episode ends
+        e_idx = np.repeat(np.arange(3), n)
+        batch = {
+            "obs": g.normal(size=(len(e_idx), 10)).astype(np.float32),
+            "action": g.integers(0, 5, len(e_idx)),
+            "reward": g.normal(size=len(e_idx)).astype(np.float32),
+            "next_obs": g.normal(size=(len(e_idx), 10)).astype(np.float32),
+            "discount": np.full(len(e_idx), 0.6, np.float32),
+            "obstacle": g.random(len(e_idx)) < 0.5,
+        }
+        learner.store(e_idx, batch)
+        if (learner.replay.size >= cfg.learning_starts).all():
+            learner.learn(active)
+        if step % 10 == 9:
+            _cache_holds_every_snapshot_q(learner)
+    assert int(learner.snap_count.min()) > cfg.avg_k  # the oldest snapshots were overwritten
+    assert int(learner.replay.pools[-1].ptr.min()) < int(learner.replay.pools[-1].size.min())  # wrapped
+
+
+@pytest.mark.parametrize("name", list(PRESETS))
+def test_target_cache_changes_no_result(name):
+    """Training with the cache equals training without it, bit for bit: weights and every episode."""
+    base = PRESETS[name].replace(
+        episodes=12, learning_starts=64, batch_size=32, buffer_size=300, target_sync=20, max_episode_steps=200
+    )
+    cached = train(base, [0, 1, 2], scenario="random", progress=False)
+    plain = train(base.replace(target_cache=False), [0, 1, 2], scenario="random", progress=False)
+    assert cached.metrics["gradient_steps"] > 300  # the buffer of 300 wrapped around
+    assert _episodes(cached).equals(_episodes(plain))
+    for p, q in zip(cached.weights, plain.weights, strict=True):
+        assert torch.equal(p, q)
