@@ -204,9 +204,11 @@ class Learner:
             td2.append(td2_part)
             grads.append(grad)
         td2 = torch.cat(td2)
+        pool_mask = batch.get("from_obstacle_pool")  # classified only
         if rows is None and n_on < E:  # from here on, only the active seeds' results
             rows = torch.nonzero(active).flatten()
-            batch, td2 = {k: v[rows] for k, v in batch.items()}, td2[rows]
+            td2 = td2[rows]
+            pool_mask = None if pool_mask is None else pool_mask[rows]
         per_seed = td2.mean(1)
         if not bool(torch.isfinite(per_seed).all()):
             bad = torch.nonzero(~torch.isfinite(per_seed)).flatten()
@@ -215,7 +217,7 @@ class Learner:
         self.opt.step([torch.cat(grads)], active)
         self.grad_steps += active.long()
         self._sync(active & (self.grad_steps % self.cfg.target_sync == 0))
-        self.replay.observe_td(batch, td2, rows)
+        self.replay.observe_td(pool_mask, td2, rows)
         loss = torch.zeros(E, device=self.device)
         loss[active] = per_seed
         return loss

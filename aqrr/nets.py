@@ -1,11 +1,11 @@
 """Q-networks and Adam stacked over a leading seed axis E.
 
 Each seed's MLP is a row of one flat parameter [E, P]; `unflatten` views it as weights [E, in, out] and biases
-[E, 1, out], applied to inputs [E, B, in] with batched matmuls. One flat tensor keeps the optimiser and the
-target copies to a handful of whole-tensor ops per step. Seeds never interact, so autograd on the sum of
-per-seed losses yields each seed's own gradient, and Adam, being elementwise, updates each slice exactly as
-a lone optimiser would — provided each seed keeps its own step count, which is why Adam is written out here
-(torch's keeps one).
+[E, 1, out], applied to inputs [E, B, in] with batched matmuls. One flat tensor keeps the target copies to a
+few whole-tensor ops per step. Seeds never interact, so the gradient of the sum of per-seed losses is each
+seed's own gradient, and Adam, being elementwise, updates each slice exactly as a lone optimiser would —
+provided each seed keeps its own step count, which is why StackedAdam hands torch's Adam each seed's slice as
+a parameter of its own.
 """
 
 from __future__ import annotations
@@ -129,69 +129,36 @@ def flops_per_forward(sizes: tuple[int, ...], rows: int) -> int:
 
 
 class StackedAdam:
-    """Adam over stacked parameters with a per-seed step count and a per-seed on/off mask.
+    """Adam over stacked parameters [E, ...] with a per-seed step count and a per-seed on/off mask.
 
-    Matches torch.optim.Adam (defaults, no weight decay) slice by slice. A masked-off seed's parameters and
-    moments stay untouched, so a seed that has not started, or has finished, learning is frozen exactly.
+    torch.optim.Adam with its fused kernel, given each seed's slice of each parameter as a parameter of its
+    own: each seed keeps its own step count (seeds start learning at different steps), and a seed left out
+    of a step gets no gradient, which Adam skips, so its weights and moments stay exactly as they were.
+    Slice by slice this is torch.optim.Adam(fused=True) on a lone seed's net.
     """
 
     def __init__(self, params: list[torch.Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
         self.params = params
-        self.lr, (self.b1, self.b2), self.eps = lr, betas, eps
-        self.m = [torch.zeros_like(p) for p in params]
-        self.v = [torch.zeros_like(p) for p in params]
-        self.steps = torch.zeros(params[0].shape[0], dtype=torch.float64, device=params[0].device)
+        self.rows = [list(p.unbind(0)) for p in params]  # [parameter][seed], views into the stacks
+        self.opt = torch.optim.Adam(
+            [r for rows in self.rows for r in rows], lr=lr, betas=betas, eps=eps, fused=True
+        )
 
     @torch.no_grad()
     def step(self, grads: list[torch.Tensor], active: torch.Tensor) -> None:
         """One step for the seeds in `active` [E] bool. `grads` are either [E, ...] for all seeds (the rows
         of inactive seeds are ignored) or [n_active, ...] for the active seeds only, in seed order."""
-        E = len(active)
-        self.steps += active.to(self.steps.dtype)
-        on = torch.nonzero(active).flatten()
-        off = torch.nonzero(~active).flatten()
-        if 4 * len(off) <= E:
-            # Few seeds frozen (the usual case): update every row in place, then put the frozen rows back,
-            # which is cheaper than gathering and scattering the active ones.
-            if grads[0].shape[0] != E:
-                grads = [
-                    g.new_zeros(p.shape).index_copy_(0, on, g)
-                    for p, g in zip(self.params, grads, strict=True)
-                ]
-            frozen = [(p[off], m[off], v[off]) for p, m, v in zip(self.params, self.m, self.v, strict=True)]
-            self._update(self.params, self.m, self.v, grads, self.steps.clamp(min=1))
-            for (fp, fm, fv), p, m, v in zip(frozen, self.params, self.m, self.v, strict=True):
-                p.index_copy_(0, off, fp)
-                m.index_copy_(0, off, fm)
-                v.index_copy_(0, off, fv)
-            return
-        if grads[0].shape[0] != len(on):
-            grads = [g[on] for g in grads]
-        rows = [[t[on] for t in ts] for ts in (self.params, self.m, self.v)]
-        self._update(*rows, grads, self.steps[on])
-        for ts, sub in zip((self.params, self.m, self.v), rows, strict=True):
-            for t, s in zip(ts, sub, strict=True):
-                t.index_copy_(0, on, s)
-
-    def _update(self, params, ms, vs, grads, t: torch.Tensor) -> None:
-        """Adam in place on stacked rows whose step counts are t [rows] (float64)."""
-        dtype = params[0].dtype
-        step_size = (self.lr / (1 - self.b1**t)).to(dtype)
-        bc2_sqrt = (1 - self.b2**t).sqrt().to(dtype)
-        for p, g, m, v in zip(params, grads, ms, vs, strict=True):
-            shape = (-1,) + (1,) * (p.dim() - 1)
-            m.mul_(self.b1).add_(g, alpha=1 - self.b1)
-            v.mul_(self.b2).addcmul_(g, g, value=1 - self.b2)
-            # + 1e-30: sqrt is ~15x slower on exact zeros here (weights that never got a gradient have v = 0).
-            # Above v ~ 2e-23 it is lost to rounding; below, eps = 1e-8 dominates the denominator, so no
-            # update moves by more than ~1e-7 of itself.
-            denom = v.add(1e-30).sqrt_().div_(bc2_sqrt.view(shape)).add_(self.eps)
-            p.sub_((m * step_size.view(shape)).div_(denom))
+        on = torch.nonzero(active).flatten().tolist()
+        for rows, g in zip(self.rows, grads, strict=True):
+            g_rows = g.unbind(0)
+            for r in rows:
+                r.grad = None
+            for j, e in enumerate(on):
+                rows[e].grad = g_rows[e if len(g_rows) == len(rows) else j]
+        self.opt.step()
 
     def state_dict(self) -> dict:
-        return {"m": self.m, "v": self.v, "steps": self.steps}
+        return self.opt.state_dict()
 
     def load_state_dict(self, state: dict) -> None:
-        for dst, src in zip(self.m + self.v, state["m"] + state["v"], strict=True):
-            dst.copy_(src)
-        self.steps.copy_(state["steps"])
+        self.opt.load_state_dict(state)

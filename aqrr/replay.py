@@ -15,6 +15,8 @@ import numpy as np
 import torch
 from scipy.signal import lfilter
 
+from aqrr.geometry import kernel
+
 FIELDS = ("obs", "action", "reward", "next_obs", "discount", "obstacle")
 
 
@@ -189,12 +191,35 @@ def prioritized_keys(candidates: int, batch: int, top_h: float) -> int:
     return candidates - round_half_up(batch * top_h)
 
 
+@kernel
+def _prioritized_rows(rewards, keys, n_top, out):
+    """reward_prioritized for CPU arrays, one row at a time (two stable sorts of ~200 numbers per seed cost
+    torch more in dispatch than in sorting)."""
+    for r in range(rewards.shape[0]):
+        order = np.argsort(-rewards[r], kind="mergesort")
+        fill = np.argsort(keys[r], kind="mergesort")
+        for j in range(n_top):
+            out[r, j] = order[j]
+        for j in range(out.shape[1] - n_top):
+            out[r, n_top + j] = order[n_top + fill[j]]
+
+
 def reward_prioritized(rewards: torch.Tensor, batch: int, top_h: float, keys: torch.Tensor) -> torch.Tensor:
     """Positions [E, batch] into a candidate set with stored rewards [E, m] (§3.2.3, step 8): the top
     round(batch·h) by reward, then the rest of the batch uniformly without replacement from the other
     candidates, the ones with the smallest of the uniform `keys` [E, prioritized_keys(m, batch, h)]. Ties
-    keep the candidates' draw order (stable sort)."""
+    keep the candidates' draw order (stable sort). On a CPU a compiled loop does it, elsewhere torch; the
+    two agree exactly (tested)."""
     n_top = round_half_up(batch * top_h)
+    if rewards.device.type != "cpu":
+        return prioritized_torch(rewards, batch, n_top, keys)
+    out = np.empty((rewards.shape[0], batch), np.int64)
+    _prioritized_rows(rewards.contiguous().numpy(), keys.contiguous().numpy(), n_top, out)
+    return torch.from_numpy(out)
+
+
+def prioritized_torch(rewards: torch.Tensor, batch: int, n_top: int, keys: torch.Tensor) -> torch.Tensor:
+    """reward_prioritized in torch ops, for devices other than the CPU."""
     order = torch.sort(rewards, dim=1, descending=True, stable=True).indices
     top, rest = order[:, :n_top], order[:, n_top:]
     fill = rest.gather(1, keys.argsort(dim=1, stable=True)[:, : batch - n_top])
@@ -276,14 +301,14 @@ class Replay:
         return out
 
     @torch.no_grad()
-    def observe_td(self, batch: dict[str, torch.Tensor], td2: torch.Tensor, rows=None) -> None:
-        """Feed the squared TD errors [E', B] of the seeds in `rows` (None = all) back into the pools'
-        running losses (classified only)."""
+    def observe_td(self, from_obstacle_pool: torch.Tensor | None, td2: torch.Tensor, rows=None) -> None:
+        """Feed the squared TD errors [E', B] of the seeds in `rows` (None = all), with the batch's
+        "from_obstacle_pool" [E', B], back into the pools' running losses (classified only)."""
         if not self.classified:
             return
         decay = self.cfg.ecms_loss_decay
         pick_rows = slice(None) if rows is None else rows
-        for i, mask in enumerate((batch["from_obstacle_pool"], ~batch["from_obstacle_pool"])):
+        for i, mask in enumerate((from_obstacle_pool, ~from_obstacle_pool)):
             count = mask.sum(1)
             mean = (td2 * mask).sum(1).double() / count.clamp_min(1)
             old = self.pool_loss[i, pick_rows]

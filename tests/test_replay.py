@@ -5,7 +5,15 @@ import pytest
 import torch
 
 from aqrr.config import Config
-from aqrr.replay import EpisodeStager, Replay, Ring, prioritized_keys, reward_prioritized, reward_to_go
+from aqrr.replay import (
+    EpisodeStager,
+    Replay,
+    Ring,
+    prioritized_keys,
+    prioritized_torch,
+    reward_prioritized,
+    reward_to_go,
+)
 from aqrr.streams import SeedStreams
 
 
@@ -179,6 +187,21 @@ def test_reward_prioritized_extremes_and_half_up(h, expected_top):
     assert pick[0, :expected_top].tolist() == list(range(11, 11 - expected_top, -1))
 
 
+def test_reward_prioritized_compiled_equals_torch():
+    """The CPU kernel against the torch path (the one other devices take), ties included: rewards from a
+    few values, and repeated candidates as sampling with replacement gives."""
+    g = torch.Generator().manual_seed(3)
+    rewards = torch.randint(-3, 4, (50, 192), generator=g).float() / 2
+    rewards[:, 100:] = rewards[:, :92]
+    rewards[0] = -0.0
+    rewards[1, ::2] = 0.0
+    for h in (0.0, 0.5, 0.3125, 1.0):
+        keys = _keys(rewards, 128, h, 4)
+        n_top = round(128 * h + 1e-9)
+        compiled = reward_prioritized(rewards, batch=128, top_h=h, keys=keys)
+        assert torch.equal(compiled, prioritized_torch(rewards, 128, n_top, keys))
+
+
 def _batch(obstacle, reward):
     n = len(reward)
     return {
@@ -214,6 +237,5 @@ def test_classified_routing_and_share():
 def test_classified_running_loss_follows_td_errors():
     cfg = Config(selection="classified", batch_size=4, buffer_size=40, learning_starts=1, ecms_loss_decay=0.5)
     replay = Replay(cfg, n_envs=1, obs_dim=1)
-    batch = {"from_obstacle_pool": torch.tensor([[True, True, False, False]])}
-    replay.observe_td(batch, torch.tensor([[4.0, 2.0, 1.0, 1.0]]))
+    replay.observe_td(torch.tensor([[True, True, False, False]]), torch.tensor([[4.0, 2.0, 1.0, 1.0]]))
     assert replay.pool_loss[:, 0].tolist() == [0.5 * 1 + 0.5 * 3.0, 0.5 * 1 + 0.5 * 1.0]
