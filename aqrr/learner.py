@@ -46,8 +46,9 @@ EPISODE_COLUMNS = (
 )
 
 
-# Networks evaluated per chunk on a CPU. Timing learn() at E = 100, chunks of 16-33 seeds (aqrr, K + 1 = 6
-# nets each) and of 50 (ddqn, 2 each) were the fastest of those tried; 4 seeds, or all 100, were slower.
+# Networks evaluated per chunk on a CPU. Timing learn() at E = 100 without the target cache, chunks of 16-33
+# seeds (aqrr, K + 1 = 6 nets each) and of 50 (ddqn, 2 each) were the fastest of those tried; 4 seeds, or
+# all 100, were slower.
 CHUNK_NETS = 128
 
 
@@ -78,9 +79,11 @@ class Learner:
         self.cache_rows = 0
         self.streams = SeedStreams(seeds, self.device)
         self.n_actions = n_actions
-        # Seeds per chunk of an update: on a CPU a chunk's activations (K + 1 nets on s', one on s) fit in
-        # the core's cache; a GPU takes all seeds at once. Chunking changes no result, only the speed.
-        self.chunk = E if self.device.type == "cuda" else max(1, CHUNK_NETS // (K + 1))
+        # Seeds per chunk of an update: on a CPU a chunk's activations (the online net and, without the
+        # target cache, the K snapshots on s'; the online net on s) fit in the core's cache; a GPU takes all
+        # seeds at once. Chunking changes no result, only the speed.
+        nets = 2 if cfg.target_cache else K + 1
+        self.chunk = E if self.device.type == "cuda" else max(1, CHUNK_NETS // nets)
 
     @property
     def online(self) -> list[torch.Tensor]:
