@@ -15,8 +15,6 @@ import numpy as np
 import torch
 from scipy.signal import lfilter
 
-from aqrr.geometry import kernel
-
 FIELDS = ("obs", "action", "reward", "next_obs", "discount", "obstacle")
 
 
@@ -191,31 +189,30 @@ def prioritized_keys(candidates: int, batch: int, top_h: float) -> int:
     return candidates - round_half_up(batch * top_h)
 
 
-@kernel
-def _prioritized_rows(rewards, keys, n_top, out):
-    """reward_prioritized for CPU arrays, one row at a time (two stable sorts of ~200 numbers per seed cost
-    torch more in dispatch than in sorting)."""
-    for r in range(rewards.shape[0]):
-        order = np.argsort(-rewards[r], kind="mergesort")
-        fill = np.argsort(keys[r], kind="mergesort")
-        for j in range(n_top):
-            out[r, j] = order[j]
-        for j in range(out.shape[1] - n_top):
-            out[r, n_top + j] = order[n_top + fill[j]]
+def _descending_stable_order(values: np.ndarray) -> np.ndarray:
+    """Per row, the positions of float32 `values` [E, m] by value, highest first, ties in position order:
+    torch.sort(descending=True, stable=True) as one integer sort. Each value's bits are mapped to an
+    order-preserving unsigned integer (flipped, for descending) above its position, so all keys differ and
+    numpy's fast unstable sort gives the stable order."""
+    bits = (values + np.float32(0.0)).view(np.uint32)  # + 0.0: -0.0 becomes 0.0, which compares equal
+    ascending = np.where(bits >> np.uint32(31), ~bits, bits | np.uint32(0x80000000))
+    key = ((~ascending).astype(np.uint64) << np.uint64(32)) | np.arange(values.shape[1], dtype=np.uint64)
+    return (np.sort(key, axis=1) & np.uint64(0xFFFFFFFF)).astype(np.int64)
 
 
 def reward_prioritized(rewards: torch.Tensor, batch: int, top_h: float, keys: torch.Tensor) -> torch.Tensor:
     """Positions [E, batch] into a candidate set with stored rewards [E, m] (§3.2.3, step 8): the top
     round(batch·h) by reward, then the rest of the batch uniformly without replacement from the other
     candidates, the ones with the smallest of the uniform `keys` [E, prioritized_keys(m, batch, h)]. Ties
-    keep the candidates' draw order (stable sort). On a CPU a compiled loop does it, elsewhere torch; the
-    two agree exactly (tested)."""
+    keep the candidates' draw order (stable sort). On a CPU numpy does it (torch's sorts of rows this short
+    cost more), elsewhere torch; the two agree exactly (tested)."""
     n_top = round_half_up(batch * top_h)
     if rewards.device.type != "cpu":
         return prioritized_torch(rewards, batch, n_top, keys)
-    out = np.empty((rewards.shape[0], batch), np.int64)
-    _prioritized_rows(rewards.contiguous().numpy(), keys.contiguous().numpy(), n_top, out)
-    return torch.from_numpy(out)
+    order = _descending_stable_order(rewards.numpy())
+    fill = np.argsort(keys.numpy(), axis=1, kind="stable")[:, : batch - n_top]
+    picked = np.concatenate([order[:, :n_top], np.take_along_axis(order[:, n_top:], fill, axis=1)], axis=1)
+    return torch.from_numpy(picked)
 
 
 def prioritized_torch(rewards: torch.Tensor, batch: int, n_top: int, keys: torch.Tensor) -> torch.Tensor:

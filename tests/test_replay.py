@@ -188,13 +188,16 @@ def test_reward_prioritized_extremes_and_half_up(h, expected_top):
 
 
 def test_reward_prioritized_compiled_equals_torch():
-    """The CPU kernel against the torch path (the one other devices take), ties included: rewards from a
-    few values, and repeated candidates as sampling with replacement gives."""
+    """The CPU path against the torch path (the one other devices take), ties included: rewards from a
+    few values, repeated candidates as sampling with replacement gives, -0.0 beside 0.0, and extremes."""
     g = torch.Generator().manual_seed(3)
     rewards = torch.randint(-3, 4, (50, 192), generator=g).float() / 2
     rewards[:, 100:] = rewards[:, :92]
     rewards[0] = -0.0
     rewards[1, ::2] = 0.0
+    rewards[1, 1::4] = -0.0
+    rewards[2, :4] = torch.tensor([float("inf"), -float("inf"), 3.0e38, -1.0e-45])
+    rewards[3] = torch.randn(192, generator=g)
     for h in (0.0, 0.5, 0.3125, 1.0):
         keys = _keys(rewards, 128, h, 4)
         n_top = round(128 * h + 1e-9)
