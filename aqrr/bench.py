@@ -112,7 +112,7 @@ def learner_rate(
     learning_starts: int | None = None,
     settle: int = 200,
     workers: int = 1,
-) -> float:
+) -> tuple[float, float]:
     """(agent-updates/s, target-cache net-rows per update) of `train` for preset `name` with E seeds, over
     `steps` lockstep steps after warm-up: two runs from the same start, one `steps` longer; their difference
     is timed (runs are deterministic), so start-up and warm-up cancel."""

@@ -145,7 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
         "utilisation, the env's steps/s, and SB3 DQN when installed. E > 1 is measured with one "
         "process and again with --workers processes (the matmul reference then uses as many threads). "
         "At E = 100 it also times the gradient step alone, without env, acting or replay sampling: "
-        "what the loop would reach if those cost nothing.",
+        "what the loop would reach if those cost nothing. FLOPs are those actually done: with the target "
+        "cache, the rows it evaluated, as the learner counted them.",
     )
     b.add_argument("--quick", action="store_true", help="fewer steps: under a minute")
     b.add_argument("--json", action="store_true", help="print the results as JSON")
