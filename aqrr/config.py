@@ -86,9 +86,9 @@ class Config:
     target_cache: bool = True
     """Keep each stored next state's Q-values under the K target snapshots in replay, computed when the
     transition is stored or the snapshot taken, instead of running the K snapshots on every batch. Snapshots
-    are frozen, so the values are the same: bitwise for the study's 10-64-64-5 net on the CPU (tested), to
-    the last bit for toy sizes; only the speed differs. False computes them per batch, as the paper
-    describes."""
+    are frozen, so the values are the same: bitwise for the study's 10-64-64-5 net on the CPU (tested); for
+    toy sizes they may differ in the last bit. Only the speed differs. False computes them per batch, as
+    the paper describes."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
