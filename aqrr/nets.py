@@ -138,7 +138,6 @@ class StackedAdam:
     """
 
     def __init__(self, params: list[torch.Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
-        self.params = params
         self.rows = [list(p.unbind(0)) for p in params]  # [parameter][seed], views into the stacks
         self.opt = torch.optim.Adam(
             [r for rows in self.rows for r in rows], lr=lr, betas=betas, eps=eps, fused=True
