@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from aqrr.config import Config, ConfigError
 from aqrr.nets import StackedAdam, flatten, forward, init_params, q_values, td_loss_grad, unflatten, with_ones
-from aqrr.replay import EpisodeStager, Replay
+from aqrr.replay import EpisodeStager, Replay, with_states
 from aqrr.streams import SeedStreams
 
 PATH_PLANNING = "aqrr/PathPlanning-v0"
@@ -134,13 +134,15 @@ class Learner:
         return (q * weight[:, :, None]).sum(1)
 
     @torch.no_grad()
-    def target(self, batch: dict[str, torch.Tensor], rows=None) -> torch.Tensor:
+    def target(self, batch: dict[str, torch.Tensor], rows=None, next_online_q: torch.Tensor | None = None):
         """Double-Q: y = R + discount · Q̂(s', argmax_a Q_online(s', a)), discount = γ^m (1 − terminated).
-        A batch sampled with the target cache carries the snapshots' Q-values as "next_q"."""
-        online = self.flat if rows is None else self.flat[rows]
-        next_action = forward(online, self.sizes, with_ones(batch["next_obs"])).argmax(-1)
+        A batch sampled with the target cache carries the snapshots' Q-values as "next_q". `next_online_q`
+        [E', B, A] is Q_online(s'), when the caller computed it already."""
+        if next_online_q is None:
+            online = self.flat if rows is None else self.flat[rows]
+            next_online_q = forward(online, self.sizes, with_ones(batch["next_obs"]))
         return batch["reward"] + batch["discount"] * self.averaged_target(
-            batch["next_obs"], next_action, rows, batch.get("next_q")
+            batch["next_obs"], next_online_q.argmax(-1), rows, batch.get("next_q")
         )
 
     # --- the target cache ----------------------------------------------------------------------------
@@ -193,16 +195,21 @@ class Learner:
         rows = None if 4 * n_on >= 3 * E else torch.nonzero(active).flatten()
         if batch is None:
             batch = self.replay.sample(self.streams, rows, drawing=active if rows is None else None)
-        elif rows is not None:
-            batch = {k: v[rows] for k, v in batch.items()}
+        else:
+            batch = with_states(batch)
+            if rows is not None:
+                batch = {k: v[rows] for k, v in batch.items()}
         td2, grads = [], []
         for lo in range(0, batch["obs"].shape[0], self.chunk):
             part = slice(lo, lo + self.chunk)
             seeds = part if rows is None else rows[part]
             chunk = {k: v[part] for k, v in batch.items()}
-            y = self.target(chunk, seeds)
             td2_part, grad = td_loss_grad(
-                self.flat[seeds], self.sizes, with_ones(chunk["obs"]), chunk["action"], y
+                self.flat[seeds],
+                self.sizes,
+                chunk["states"],  # s then s': one online pass gives the loss and the double-Q argmax
+                chunk["action"],
+                lambda next_online_q, chunk=chunk, seeds=seeds: self.target(chunk, seeds, next_online_q),
             )
             td2.append(td2_part)
             grads.append(grad)

@@ -96,30 +96,35 @@ def forward(flat: torch.Tensor, sizes: tuple[int, ...], x1: torch.Tensor) -> tor
 
 
 def td_loss_grad(
-    flat: torch.Tensor, sizes: tuple[int, ...], x1: torch.Tensor, action: torch.Tensor, y: torch.Tensor
+    flat: torch.Tensor, sizes: tuple[int, ...], x1: torch.Tensor, action: torch.Tensor, target
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Squared TD errors (Q(x, a) − y)² [n, B] and the gradient [n, P] of Σ_n mean_B of them, per net, for
-    ones-extended inputs x1 [n, B, in + 1].
+    ones-extended inputs x1 [n, B + B', in + 1]: the batch's B states, then B' further rows in the same
+    forward pass (the learner's next states, B' = B) that get no gradient. `target` is y [n, B], or a
+    function of the further rows' Q-values [n, B', A] that returns it (the double-Q target needs the online
+    net's argmax on s', and the pass is one, so the online net runs once on s and s').
 
     The MLP's backward written out (batched matmuls and ReLU masks): autograd gives the same, but its graph
     bookkeeping was most of a small update's cost. Checked against autograd in tests/test_learner.py.
     """
+    B = action.shape[1]
     params = unflatten(flat, sizes)
     n_layers = len(params) // 2
-    acts = [x1]  # each layer's input; post-ReLU, so that act > 0 is also the ReLU's mask
+    acts = [x1[:, :B]]  # each layer's input on the batch; post-ReLU, so act > 0 is also the ReLU's mask
     h = torch.bmm(x1, _first_layer(flat, sizes))
     for i in range(1, n_layers):
-        acts.append(h.relu_())
+        acts.append(h.relu_()[:, :B])
         h = torch.bmm(h, params[2 * i]).add_(params[2 * i + 1])
+    y = target(h[:, B:]) if callable(target) else target
     index = action[..., None]
-    err = h.gather(2, index)[..., 0] - y
-    d = torch.zeros_like(h).scatter_(2, index, (err * (2.0 / err.shape[1]))[..., None])
+    err = h[:, :B].gather(2, index)[..., 0] - y
+    d = err.new_zeros(*err.shape, h.shape[2]).scatter_(2, index, (err * (2.0 / B))[..., None])
     grads = []
     for i in reversed(range(1, n_layers)):
         grads[:0] = [torch.bmm(acts[i].transpose(1, 2), d), d.sum(1, keepdim=True)]
         # ReLU's backward as autograd computes it: one fused kernel, ~20x faster here than masked_fill_.
         d = torch.ops.aten.threshold_backward(torch.bmm(d, params[2 * i].transpose(1, 2)), acts[i], 0)
-    grads.insert(0, torch.bmm(x1.transpose(1, 2), d))  # W0's gradient with b0's as its last row
+    grads.insert(0, torch.bmm(acts[0].transpose(1, 2), d))  # W0's gradient with b0's as its last row
     return err * err, flatten(grads)
 
 
@@ -131,33 +136,51 @@ def flops_per_forward(sizes: tuple[int, ...], rows: int) -> int:
 class StackedAdam:
     """Adam over stacked parameters [E, ...] with a per-seed step count and a per-seed on/off mask.
 
-    torch.optim.Adam with its fused kernel, given each seed's slice of each parameter as a parameter of its
-    own: each seed keeps its own step count (seeds start learning at different steps), and a seed left out
-    of a step gets no gradient, which Adam skips, so its weights and moments stay exactly as they were.
-    Slice by slice this is torch.optim.Adam(fused=True) on a lone seed's net.
+    torch's fused Adam kernel (the one torch.optim.Adam(fused=True) runs), given each seed's slice of each
+    parameter as a tensor of its own: each seed keeps its own step count (seeds start learning at different
+    steps), and a seed left out of a step is not passed, so its weights and moments stay exactly as they
+    were. Slice by slice this is torch.optim.Adam(fused=True) on a lone seed's net, bit for bit (tested).
+    The kernel is called directly, with the moments and step counts kept here as stacked tensors: going
+    through torch.optim.Adam cost more in its per-parameter Python bookkeeping (hundreds of slices) than in
+    the kernel itself.
     """
 
     def __init__(self, params: list[torch.Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
-        self.rows = [list(p.unbind(0)) for p in params]  # [parameter][seed], views into the stacks
-        self.opt = torch.optim.Adam(
-            [r for rows in self.rows for r in rows], lr=lr, betas=betas, eps=eps, fused=True
-        )
+        self.params, self.lr, self.betas, self.eps = params, lr, betas, eps
+        self.exp_avg = [torch.zeros_like(p) for p in params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in params]
+        # One step count per seed (float32, as torch keeps them), shared by that seed's slices.
+        self.steps = torch.zeros(params[0].shape[0], device=params[0].device)
+        self._views = [[list(t.unbind(0)) for t in group] for group in (params, self.exp_avg, self.exp_avg_sq)]
+        self._step_views = list(self.steps.unbind(0))
 
     @torch.no_grad()
     def step(self, grads: list[torch.Tensor], active: torch.Tensor) -> None:
         """One step for the seeds in `active` [E] bool. `grads` are either [E, ...] for all seeds (the rows
         of inactive seeds are ignored) or [n_active, ...] for the active seeds only, in seed order."""
         on = torch.nonzero(active).flatten().tolist()
-        for rows, g in zip(self.rows, grads, strict=True):
+        if not on:
+            return
+        self.steps += active.to(self.steps.dtype)
+        ps, ms, vs, gs = [], [], [], []
+        for p_rows, m_rows, v_rows, g in zip(*self._views, grads, strict=True):
             g_rows = g.unbind(0)
-            for r in rows:
-                r.grad = None
-            for j, e in enumerate(on):
-                rows[e].grad = g_rows[e if len(g_rows) == len(rows) else j]
-        self.opt.step()
+            full = len(g_rows) == len(p_rows)
+            ps += [p_rows[e] for e in on]
+            ms += [m_rows[e] for e in on]
+            vs += [v_rows[e] for e in on]
+            gs += [g_rows[e] for e in on] if full else list(g_rows)
+        steps = [self._step_views[e] for e in on] * len(self.params)
+        torch._fused_adam_(
+            ps, gs, ms, vs, [], steps,
+            amsgrad=False, lr=self.lr, beta1=self.betas[0], beta2=self.betas[1],
+            weight_decay=0.0, eps=self.eps, maximize=False,
+        )
 
     def state_dict(self) -> dict:
-        return self.opt.state_dict()
+        return {"exp_avg": self.exp_avg, "exp_avg_sq": self.exp_avg_sq, "steps": self.steps}
 
     def load_state_dict(self, state: dict) -> None:
-        self.opt.load_state_dict(state)
+        for mine, saved in zip(self.exp_avg + self.exp_avg_sq, state["exp_avg"] + state["exp_avg_sq"], strict=True):
+            mine.copy_(saved)
+        self.steps.copy_(state["steps"])

@@ -111,6 +111,15 @@ class EpisodeStager:
             getattr(self, k)[...] = v
 
 
+def with_states(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A batch given as obs and next_obs [E, B, D] (tests, the bench) with the "states" field that
+    Ring.gather makes: [E, 2B, D + 1], the obs then the next_obs, each with a 1 appended."""
+    if "states" in batch:
+        return batch
+    x = torch.cat([batch["obs"], batch["next_obs"]], dim=1)
+    return {**batch, "states": torch.cat([x, x.new_ones(*x.shape[:-1], 1)], dim=-1)}
+
+
 class Ring:
     """Per-seed FIFO ring buffers [E, capacity, ...] on the learner's device.
 
@@ -121,11 +130,15 @@ class Ring:
     def __init__(self, n_envs: int, capacity: int, obs_dim: int, device="cpu", next_q_shape=None):
         E, C = n_envs, capacity
         self.capacity = C
+        # s and s' side by side, each with a constant 1 appended (the input `nets.forward` takes): a batch's
+        # states come out of one gather as the [E', 2B, obs_dim + 1] input of the learner's one pass.
+        self.states = torch.zeros(E, C, 2, obs_dim + 1, device=device)
+        self.states[..., obs_dim] = 1.0
         self.data = {
-            "obs": torch.zeros(E, C, obs_dim, device=device),
+            "obs": self.states[:, :, 0, :obs_dim],  # views into `states`
             "action": torch.zeros(E, C, dtype=torch.int64, device=device),
             "reward": torch.zeros(E, C, device=device),
-            "next_obs": torch.zeros(E, C, obs_dim, device=device),
+            "next_obs": self.states[:, :, 1, :obs_dim],
             "discount": torch.zeros(E, C, device=device),
             "obstacle": torch.zeros(E, C, dtype=torch.bool, device=device),
         }
@@ -162,20 +175,32 @@ class Ring:
         return (u * size[:, None]).long().clamp_max(size[:, None] - 1)
 
     def gather(self, slots: torch.Tensor, rows=None) -> dict[str, torch.Tensor]:
-        seeds = torch.arange(slots.shape[0], device=slots.device) if rows is None else rows
+        """The transitions at `slots` [E', B] of the seeds in `rows`: every field [E', B, ...], and "states"
+        [E', 2B, obs_dim + 1], the B obs then the B next_obs, ones-extended ("obs" and "next_obs" are views
+        into it)."""
+        E, B = slots.shape
+        seeds = torch.arange(E, device=slots.device) if rows is None else rows
         # One flat index into [E·C, ...] per field: index_select is much cheaper than 2-D advanced indexing.
         flat = (seeds[:, None] * self.capacity + slots).view(-1)
-        return {
-            name: store.view(-1, *store.shape[2:]).index_select(0, flat).view(*slots.shape, *store.shape[2:])
+        out = {
+            name: store.view(-1, *store.shape[2:]).index_select(0, flat).view(E, B, *store.shape[2:])
             for name, store in self.data.items()
+            if name not in ("obs", "next_obs")
         }
+        pair = (2 * flat.view(E, 1, B) + torch.tensor([0, 1], device=flat.device).view(1, 2, 1)).view(-1)
+        D1 = self.states.shape[-1]
+        out["states"] = self.states.view(-1, D1).index_select(0, pair).view(E, 2 * B, D1)
+        out["obs"], out["next_obs"] = out["states"][:, :B, :-1], out["states"][:, B:, :-1]
+        return out
 
     def state_dict(self) -> dict:
-        return {"data": self.data, "ptr": self.ptr, "size": self.size}
+        data = {k: v for k, v in self.data.items() if k not in ("obs", "next_obs")}
+        return {"data": data, "states": self.states, "ptr": self.ptr, "size": self.size}
 
     def load_state_dict(self, state: dict) -> None:
         for k, v in state["data"].items():
             self.data[k].copy_(v)
+        self.states.copy_(state["states"])
         self.ptr, self.size = state["ptr"].copy(), state["size"].copy()
 
 
@@ -291,9 +316,10 @@ class Replay:
         b = self.pools[1].gather(self.pools[1].uniform(draw(B), rows), rows)
         from_obs = torch.arange(B, device=device)[None, :] < n_obs[:, None]
         out = {}
-        for k in a:
-            m = from_obs.view(from_obs.shape + (1,) * (a[k].dim() - 2))
-            out[k] = torch.where(m, a[k], b[k])
+        for k in [k for k in a if k not in ("obs", "next_obs")]:
+            m = from_obs.repeat(1, 2) if k == "states" else from_obs  # states: B obs rows, then B next_obs
+            out[k] = torch.where(m.view(m.shape + (1,) * (a[k].dim() - 2)), a[k], b[k])
+        out["obs"], out["next_obs"] = out["states"][:, :B, :-1], out["states"][:, B:, :-1]
         out["from_obstacle_pool"] = from_obs
         return out
 

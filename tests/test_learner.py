@@ -105,7 +105,7 @@ def test_stacked_adam_matches_torch_adam_per_seed_with_masks(compact_grads):
     E = 8
     params = [torch.randn(E, 4, 2), torch.randn(E, 1, 2)]
     refs = [[p[e].clone().requires_grad_() for p in params] for e in range(E)]
-    opts = [torch.optim.Adam(r, lr=0.01) for r in refs]
+    opts = [torch.optim.Adam(r, lr=0.01, fused=True) for r in refs]
     adam = StackedAdam(params, lr=0.01)
     masks = [
         [1, 1, 0, 1, 1, 1, 1, 1],  # one seed out: every row updated in place, the frozen one put back
@@ -123,9 +123,9 @@ def test_stacked_adam_matches_torch_adam_per_seed_with_masks(compact_grads):
                 for r, g in zip(refs[e], grads, strict=True):
                     r.grad = g[e].clone()
                 opts[e].step()
-    for e in range(E):
+    for e in range(E):  # bit for bit: the same kernel on the same numbers
         for p, r in zip(params, refs[e], strict=True):
-            assert torch.allclose(p[e], r.detach(), atol=1e-6)
+            assert torch.equal(p[e], r.detach())
 
 
 @pytest.mark.parametrize("selection", ["uniform", "reward_prioritized"])
