@@ -150,6 +150,7 @@ def gradient_step_rate(
     the cache's refresh to cover: about what it holds during learner_rate's timed steps. The median of
     five timings of `steps` steps each."""
     from aqrr.learner import Learner
+    from aqrr.replay import with_states
 
     cfg = preset(name)
     learner = Learner(cfg, list(range(E)), obs_dim=10, n_actions=5, device=device)
@@ -169,7 +170,7 @@ def gradient_step_rate(
         batch["from_obstacle_pool"] = (torch.arange(B) < B // 2).expand(E, B)
     if cfg.target_cache:  # as sampled from the cache
         batch["next_q"] = learner.snapshot_q(batch["next_obs"]).transpose(1, 2)
-    batch = {k: v.to(device) for k, v in batch.items()}
+    batch = {k: v.to(device) for k, v in with_states(batch).items()}  # states: as Ring.gather makes them
     active = torch.ones(E, dtype=torch.bool, device=device)
     times = _timings(lambda: learner.learn(active, batch), warm=3, repeats=steps)
     return E * steps / sorted(times)[2], learner.cache_rows / (E * (3 + 5 * steps))

@@ -175,9 +175,9 @@ class Ring:
         return (u * size[:, None]).long().clamp_max(size[:, None] - 1)
 
     def gather(self, slots: torch.Tensor, rows=None) -> dict[str, torch.Tensor]:
-        """The transitions at `slots` [E', B] of the seeds in `rows`: every field [E', B, ...], and "states"
-        [E', 2B, obs_dim + 1], the B obs then the B next_obs, ones-extended ("obs" and "next_obs" are views
-        into it)."""
+        """The transitions at `slots` [E', B] of the seeds in `rows`: every field [E', B, ...] but "obstacle"
+        (used only to route a transition into an ECMS pool), and "states" [E', 2B, obs_dim + 1], the B obs
+        then the B next_obs, ones-extended ("obs" and "next_obs" are views into it)."""
         E, B = slots.shape
         seeds = torch.arange(E, device=slots.device) if rows is None else rows
         # One flat index into [E·C, ...] per field: index_select is much cheaper than 2-D advanced indexing.
@@ -185,7 +185,7 @@ class Ring:
         out = {
             name: store.view(-1, *store.shape[2:]).index_select(0, flat).view(E, B, *store.shape[2:])
             for name, store in self.data.items()
-            if name not in ("obs", "next_obs")
+            if name not in ("obs", "next_obs", "obstacle")
         }
         pair = (2 * flat.view(E, 1, B) + torch.tensor([0, 1], device=flat.device).view(1, 2, 1)).view(-1)
         D1 = self.states.shape[-1]
@@ -220,9 +220,23 @@ def _descending_stable_order(values: np.ndarray) -> np.ndarray:
     order-preserving unsigned integer (flipped, for descending) above its position, so all keys differ and
     numpy's fast unstable sort gives the stable order."""
     bits = (values + np.float32(0.0)).view(np.uint32)  # + 0.0: -0.0 becomes 0.0, which compares equal
-    ascending = np.where(bits >> np.uint32(31), ~bits, bits | np.uint32(0x80000000))
+    # Order-preserving: a negative float's bits all flip, a positive one's sign bit only (one xor pass).
+    ascending = bits ^ (((bits >> np.uint32(31)) * np.uint32(0x7FFFFFFF)) | np.uint32(0x80000000))
     key = ((~ascending).astype(np.uint64) << np.uint64(32)) | np.arange(values.shape[1], dtype=np.uint64)
     return (np.sort(key, axis=1) & np.uint64(0xFFFFFFFF)).astype(np.int64)
+
+
+def _ascending_stable_order(u: np.ndarray) -> np.ndarray:
+    """np.argsort(u, axis=1, kind="stable") for uniforms u [E, n]. The streams' uniforms are k·2^-53 with
+    integer k, so k above the position is a unique integer key and an unstable integer sort gives the stable
+    order, about five times faster; any other input takes the argsort itself."""
+    pos_bits = max(1, (u.shape[1] - 1).bit_length())
+    scaled = u * 2.0**53
+    k = scaled.astype(np.uint64)
+    if pos_bits > 11 or not (u.size == 0 or (u.min() >= 0.0 and u.max() < 1.0 and (k == scaled).all())):
+        return np.argsort(u, axis=1, kind="stable")
+    key = (k << np.uint64(pos_bits)) | np.arange(u.shape[1], dtype=np.uint64)
+    return (np.sort(key, axis=1) & np.uint64((1 << pos_bits) - 1)).astype(np.int64)
 
 
 def reward_prioritized(rewards: torch.Tensor, batch: int, top_h: float, keys: torch.Tensor) -> torch.Tensor:
@@ -235,7 +249,7 @@ def reward_prioritized(rewards: torch.Tensor, batch: int, top_h: float, keys: to
     if rewards.device.type != "cpu":
         return prioritized_torch(rewards, batch, n_top, keys)
     order = _descending_stable_order(rewards.numpy())
-    fill = np.argsort(keys.numpy(), axis=1, kind="stable")[:, : batch - n_top]
+    fill = _ascending_stable_order(keys.numpy())[:, : batch - n_top]
     picked = np.concatenate([order[:, :n_top], np.take_along_axis(order[:, n_top:], fill, axis=1)], axis=1)
     return torch.from_numpy(picked)
 

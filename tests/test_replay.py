@@ -205,6 +205,24 @@ def test_reward_prioritized_compiled_equals_torch():
         assert torch.equal(compiled, prioritized_torch(rewards, 128, n_top, keys))
 
 
+def test_reward_prioritized_fill_order_equals_stable_argsort():
+    """The fill's integer-key sort against numpy's stable argsort: ties among the uniforms, the streams'
+    own uniforms, and inputs that are not k·2^-53 (which take the argsort)."""
+    from aqrr.replay import _ascending_stable_order
+    from aqrr.streams import SeedStreams
+
+    g = np.random.default_rng(5)
+    cases = [
+        SeedStreams(range(40)).uniform(128).numpy(),
+        g.integers(0, 4, (40, 128)) * 2.0**-53,  # many ties, tiny values
+        np.floor(g.random((40, 128)) * 8) / 8,  # ties at exact binary fractions
+        g.random((40, 128)) / 3,  # not multiples of 2^-53 in general: the fallback
+        np.zeros((3, 1)),
+    ]
+    for u in cases:
+        assert np.array_equal(_ascending_stable_order(u), np.argsort(u, axis=1, kind="stable"))
+
+
 def _batch(obstacle, reward):
     n = len(reward)
     return {
