@@ -151,7 +151,9 @@ class StackedAdam:
         self.exp_avg_sq = [torch.zeros_like(p) for p in params]
         # One step count per seed (float32, as torch keeps them), shared by that seed's slices.
         self.steps = torch.zeros(params[0].shape[0], device=params[0].device)
-        self._views = [[list(t.unbind(0)) for t in group] for group in (params, self.exp_avg, self.exp_avg_sq)]
+        self._views = [
+            [list(t.unbind(0)) for t in group] for group in (params, self.exp_avg, self.exp_avg_sq)
+        ]
         self._step_views = list(self.steps.unbind(0))
 
     @torch.no_grad()
@@ -172,15 +174,27 @@ class StackedAdam:
             gs += [g_rows[e] for e in on] if full else list(g_rows)
         steps = [self._step_views[e] for e in on] * len(self.params)
         torch._fused_adam_(
-            ps, gs, ms, vs, [], steps,
-            amsgrad=False, lr=self.lr, beta1=self.betas[0], beta2=self.betas[1],
-            weight_decay=0.0, eps=self.eps, maximize=False,
+            ps,
+            gs,
+            ms,
+            vs,
+            [],
+            steps,
+            amsgrad=False,
+            lr=self.lr,
+            beta1=self.betas[0],
+            beta2=self.betas[1],
+            weight_decay=0.0,
+            eps=self.eps,
+            maximize=False,
         )
 
     def state_dict(self) -> dict:
         return {"exp_avg": self.exp_avg, "exp_avg_sq": self.exp_avg_sq, "steps": self.steps}
 
     def load_state_dict(self, state: dict) -> None:
-        for mine, saved in zip(self.exp_avg + self.exp_avg_sq, state["exp_avg"] + state["exp_avg_sq"], strict=True):
+        for mine, saved in zip(
+            self.exp_avg + self.exp_avg_sq, state["exp_avg"] + state["exp_avg_sq"], strict=True
+        ):
             mine.copy_(saved)
         self.steps.copy_(state["steps"])
