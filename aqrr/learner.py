@@ -224,7 +224,7 @@ class Learner:
             bad = torch.nonzero(~torch.isfinite(per_seed)).flatten()
             bad = (bad if rows is None else rows[bad]).tolist()
             raise TrainingDiverged(f"loss is NaN or inf for seed index(es) {bad}")
-        self.opt.step([torch.cat(grads)], active)
+        self.opt.step([grads], active)  # the chunks' gradients, unstacked
         self.grad_steps += active.long()
         self._sync(active & (self.grad_steps % self.cfg.target_sync == 0))
         self.replay.observe_td(pool_mask, td2, rows)

@@ -123,7 +123,9 @@ def td_loss_grad(
     for i in reversed(range(1, n_layers)):
         grads[:0] = [torch.bmm(acts[i].transpose(1, 2), d), d.sum(1, keepdim=True)]
         # ReLU's backward as autograd computes it: one fused kernel, ~20x faster here than masked_fill_.
-        d = torch.ops.aten.threshold_backward(torch.bmm(d, params[2 * i].transpose(1, 2)), acts[i], 0)
+        # In place: writing a fresh tensor costs more than the pass itself at these sizes.
+        d = torch.bmm(d, params[2 * i].transpose(1, 2))
+        torch.ops.aten.threshold_backward.grad_input(d, acts[i], 0, grad_input=d)
     grads.insert(0, torch.bmm(acts[0].transpose(1, 2), d))  # W0's gradient with b0's as its last row
     return err * err, flatten(grads)
 
@@ -158,15 +160,16 @@ class StackedAdam:
 
     @torch.no_grad()
     def step(self, grads: list[torch.Tensor], active: torch.Tensor) -> None:
-        """One step for the seeds in `active` [E] bool. `grads` are either [E, ...] for all seeds (the rows
-        of inactive seeds are ignored) or [n_active, ...] for the active seeds only, in seed order."""
+        """One step for the seeds in `active` [E] bool. Each of `grads` is either [E, ...] for all seeds (the
+        rows of inactive seeds are ignored) or [n_active, ...] for the active seeds only, in seed order; or a
+        list of such tensors that stacked along dim 0 would be one (the learner's chunks, left unstacked)."""
         on = torch.nonzero(active).flatten().tolist()
         if not on:
             return
         self.steps += active.to(self.steps.dtype)
         ps, ms, vs, gs = [], [], [], []
         for p_rows, m_rows, v_rows, g in zip(*self._views, grads, strict=True):
-            g_rows = g.unbind(0)
+            g_rows = g.unbind(0) if torch.is_tensor(g) else [r for part in g for r in part.unbind(0)]
             full = len(g_rows) == len(p_rows)
             ps += [p_rows[e] for e in on]
             ms += [m_rows[e] for e in on]
