@@ -52,6 +52,11 @@ EPISODE_COLUMNS = (
 CHUNK_NETS = 128
 
 
+# What a checkpoint holds changes with the code; --resume refuses another format with a clear line instead of
+# failing somewhere inside. 2: replay's states field (s and s' side by side) and Adam's own moment tensors.
+CHECKPOINT_FORMAT = 2
+
+
 class TrainingDiverged(RuntimeError):
     """The loss became NaN or inf; the last checkpoint is kept."""
 
@@ -410,6 +415,12 @@ def train(
 
     if resume and ckpt_path is not None and ckpt_path.exists():
         ckpt = torch.load(ckpt_path, weights_only=False, map_location=device)
+        if ckpt.get("format", 1) != CHECKPOINT_FORMAT:
+            raise ConfigError(
+                f"--resume: {ckpt_path} was written by another version of aqrr (checkpoint format "
+                f"{ckpt.get('format', 1)}, this version reads {CHECKPOINT_FORMAT}); "
+                "train again without --resume"
+            )
         if ckpt["run"] != run:
             diff = sorted(k for k in run if ckpt["run"].get(k) != run[k])
             if "config" in diff:
@@ -445,6 +456,7 @@ def train(
     def save_checkpoint() -> None:
         loop.elapsed = time.perf_counter() - t0
         state = {
+            "format": CHECKPOINT_FORMAT,
             "run": run,
             "learner": learner.state_dict(),
             "stager": stager.state_dict(),

@@ -231,9 +231,11 @@ def _ascending_stable_order(u: np.ndarray) -> np.ndarray:
     integer k, so k above the position is a unique integer key and an unstable integer sort gives the stable
     order, about five times faster; any other input takes the argsort itself."""
     pos_bits = max(1, (u.shape[1] - 1).bit_length())
+    if pos_bits > 11 or u.size == 0 or not (u.min() >= 0.0 and u.max() < 1.0):  # NaN fails this too
+        return np.argsort(u, axis=1, kind="stable")
     scaled = u * 2.0**53
     k = scaled.astype(np.uint64)
-    if pos_bits > 11 or not (u.size == 0 or (u.min() >= 0.0 and u.max() < 1.0 and (k == scaled).all())):
+    if not (k == scaled).all():
         return np.argsort(u, axis=1, kind="stable")
     key = (k << np.uint64(pos_bits)) | np.arange(u.shape[1], dtype=np.uint64)
     return (np.sort(key, axis=1) & np.uint64((1 << pos_bits) - 1)).astype(np.int64)

@@ -217,6 +217,7 @@ def test_reward_prioritized_fill_order_equals_stable_argsort():
         g.integers(0, 4, (40, 128)) * 2.0**-53,  # many ties, tiny values
         np.floor(g.random((40, 128)) * 8) / 8,  # ties at exact binary fractions
         g.random((40, 128)) / 3,  # not multiples of 2^-53 in general: the fallback
+        np.where(g.random((40, 128)) < 0.1, np.nan, -g.random((40, 128))),  # outside [0, 1): the fallback
         np.zeros((3, 1)),
     ]
     for u in cases:

@@ -86,6 +86,18 @@ def test_resume_refuses_a_different_config(tmp_path):
         train(cfg.replace(gamma=0.9), [0], out=tmp_path, progress=False, resume=True)
 
 
+def test_resume_refuses_a_checkpoint_of_another_format(tmp_path):
+    cfg = preset("ddqn").replace(episodes=4, checkpoint_every=1, **SMALL)
+    with pytest.raises(StoppedEarly):
+        train(cfg, [0], out=tmp_path, progress=False, stop_after_checkpoints=1)
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    del ckpt["format"]  # as written before the format was recorded
+    torch.save(ckpt, tmp_path / "checkpoint.pt")
+    with pytest.raises(ConfigError, match="another version of aqrr"):
+        train(cfg, [0], out=tmp_path, progress=False, resume=True)
+    assert not (tmp_path / "metrics.json").exists()
+
+
 def test_divergence_stops_with_a_clear_error_and_keeps_the_checkpoint(tmp_path):
     cfg = preset("ddqn").replace(episodes=50, checkpoint_every=1, lr=1e30, **SMALL)
     with pytest.raises(TrainingDiverged, match="NaN or inf"):
