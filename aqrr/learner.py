@@ -180,7 +180,7 @@ class Learner:
             self.cache_rows += int(size.sum())
             for lo in range(0, n, block):
                 slots = torch.arange(lo, min(lo + block, n), device=self.device)
-                x1 = with_ones(ring.data["next_obs"][e[:, None], slots])
+                x1 = ring.states[e[:, None], slots, 1]  # s', ones-extended as stored
                 q = forward(self.snap_flat[e, k], self.sizes, x1)
                 ring.data["next_q"][e[:, None], slots, k[:, None]] = q
 

@@ -15,7 +15,11 @@ import numpy as np
 import torch
 from scipy.signal import lfilter
 
+from aqrr.nets import with_ones
+
 FIELDS = ("obs", "action", "reward", "next_obs", "discount", "obstacle")
+# Fields that are views into Ring.states (s and s' side by side, ones-extended), not stores of their own.
+STATE_VIEWS = ("obs", "next_obs")
 
 
 def reward_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
@@ -116,8 +120,14 @@ def with_states(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     Ring.gather makes: [E, 2B, D + 1], the obs then the next_obs, each with a 1 appended."""
     if "states" in batch:
         return batch
-    x = torch.cat([batch["obs"], batch["next_obs"]], dim=1)
-    return {**batch, "states": torch.cat([x, x.new_ones(*x.shape[:-1], 1)], dim=-1)}
+    return {**batch, "states": with_ones(torch.cat([batch["obs"], batch["next_obs"]], dim=1))}
+
+
+def _state_views(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Set a batch's "obs" and "next_obs" [E', B, D] as views into its "states" [E', 2B, D + 1]."""
+    B = batch["states"].shape[1] // 2
+    batch["obs"], batch["next_obs"] = batch["states"][:, :B, :-1], batch["states"][:, B:, :-1]
+    return batch
 
 
 class Ring:
@@ -185,16 +195,15 @@ class Ring:
         out = {
             name: store.view(-1, *store.shape[2:]).index_select(0, flat).view(E, B, *store.shape[2:])
             for name, store in self.data.items()
-            if name not in ("obs", "next_obs", "obstacle")
+            if name not in (*STATE_VIEWS, "obstacle")
         }
         pair = (2 * flat.view(E, 1, B) + torch.tensor([0, 1], device=flat.device).view(1, 2, 1)).view(-1)
         D1 = self.states.shape[-1]
         out["states"] = self.states.view(-1, D1).index_select(0, pair).view(E, 2 * B, D1)
-        out["obs"], out["next_obs"] = out["states"][:, :B, :-1], out["states"][:, B:, :-1]
-        return out
+        return _state_views(out)
 
     def state_dict(self) -> dict:
-        data = {k: v for k, v in self.data.items() if k not in ("obs", "next_obs")}
+        data = {k: v for k, v in self.data.items() if k not in STATE_VIEWS}
         return {"data": data, "states": self.states, "ptr": self.ptr, "size": self.size}
 
     def load_state_dict(self, state: dict) -> None:
@@ -332,12 +341,11 @@ class Replay:
         b = self.pools[1].gather(self.pools[1].uniform(draw(B), rows), rows)
         from_obs = torch.arange(B, device=device)[None, :] < n_obs[:, None]
         out = {}
-        for k in [k for k in a if k not in ("obs", "next_obs")]:
+        for k in [k for k in a if k not in STATE_VIEWS]:
             m = from_obs.repeat(1, 2) if k == "states" else from_obs  # states: B obs rows, then B next_obs
             out[k] = torch.where(m.view(m.shape + (1,) * (a[k].dim() - 2)), a[k], b[k])
-        out["obs"], out["next_obs"] = out["states"][:, :B, :-1], out["states"][:, B:, :-1]
         out["from_obstacle_pool"] = from_obs
-        return out
+        return _state_views(out)
 
     @torch.no_grad()
     def observe_td(self, from_obstacle_pool: torch.Tensor | None, td2: torch.Tensor, rows=None) -> None:
