@@ -287,6 +287,28 @@ class TrainResult:
     traces: list[dict]
 
 
+def keep_freed_memory() -> None:
+    """Have glibc's malloc keep freed memory for reuse instead of handing it back to the OS.
+
+    Every gradient step allocates and frees the same temporaries of a few MB. glibc maps blocks above an
+    adaptive threshold afresh and trims the heap's free top, so a new process kept taking fresh pages and
+    their page faults: a new worker's gradient step at E = 50 ran about 30% slower than the same step in a
+    process that had trained before (whose thresholds had grown). Fixed thresholds (blocks under 32 MB from
+    the heap, never trimmed below 1 GB) remove the difference. Memory use grows only by the step's peak
+    temporaries; results do not change. Without glibc this does nothing."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"))
+        mallopt = libc.mallopt
+    except (OSError, AttributeError, TypeError):
+        return
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    mallopt(M_MMAP_THRESHOLD, 32 << 20)  # glibc's largest allowed value
+    mallopt(M_TRIM_THRESHOLD, 1 << 30)
+
+
 def make_env(env_id: str, n_envs: int, scenario: str, cfg: Config):
     if env_id == PATH_PLANNING:
         from aqrr.env import PathPlanningVectorEnv
@@ -400,6 +422,7 @@ def train(
             max_steps=max_steps,
         )
         return _train_sharded(seeds, out, workers, dims, progress, shard_args)
+    keep_freed_memory()
     env = make_env(env_id, len(seeds), scenario, cfg)
     obs_dim = int(np.prod(env.single_observation_space.shape))
     n_actions = int(env.single_action_space.n)

@@ -7,8 +7,18 @@ import pytest
 import torch
 
 from aqrr.config import PRESETS, Config
-from aqrr.learner import Learner, train
-from aqrr.nets import StackedAdam, flatten, forward, init_params, q_values, td_loss_grad, unflatten, with_ones
+from aqrr.learner import Learner, keep_freed_memory, train
+from aqrr.nets import (
+    StackedAdam,
+    _weight_grad,
+    flatten,
+    forward,
+    init_params,
+    q_values,
+    td_loss_grad,
+    unflatten,
+    with_ones,
+)
 
 
 def constant_net(learner_params, values):
@@ -209,6 +219,26 @@ def test_hand_written_backward_matches_autograd():
     assert torch.allclose(grad, flat.grad, atol=1e-6)
     fast = forward(flat.detach(), sizes, with_ones(x))
     assert torch.allclose(fast, q_values(unflatten(flat, sizes), x), atol=1e-6)
+
+
+def test_narrow_weight_gradient_is_the_plain_product_bit_for_bit():
+    """The output layer's weight gradient is computed as (dᵀ act)ᵀ for speed; at the study's shapes (batch
+    128, 64 hidden units, 5 actions) it must equal actᵀ d exactly, or results would depend on the trick."""
+    g = torch.Generator().manual_seed(3)
+    act, d = torch.rand(6, 128, 64, generator=g), torch.randn(6, 128, 5, generator=g)
+    assert torch.equal(_weight_grad(act, d), torch.bmm(act.transpose(1, 2), d))
+    wide = torch.randn(6, 128, 64, generator=g)  # the plain product, as for the hidden layers
+    assert torch.equal(_weight_grad(act, wide), torch.bmm(act.transpose(1, 2), wide))
+
+
+def test_keep_freed_memory_does_nothing_without_glibc(monkeypatch):
+    import ctypes
+
+    def no_libc(name):
+        raise OSError(f"cannot load {name}")
+
+    monkeypatch.setattr(ctypes, "CDLL", no_libc)
+    keep_freed_memory()  # no error: the tuning is optional
 
 
 def test_chunking_seeds_changes_no_result():
