@@ -294,8 +294,9 @@ def keep_freed_memory() -> None:
     adaptive threshold afresh and trims the heap's free top, so a new process kept taking fresh pages and
     their page faults: a new worker's gradient step at E = 50 ran about 30% slower than the same step in a
     process that had trained before (whose thresholds had grown). Fixed thresholds (blocks under 32 MB from
-    the heap, never trimmed below 1 GB) remove the difference. Memory use grows only by the step's peak
-    temporaries; results do not change. Without glibc this does nothing."""
+    the heap, never trimmed below 1 GB) remove the difference. The setting is process-wide and stays after
+    `train` returns; memory use grows only by the step's peak temporaries, and results do not change.
+    Without glibc this does nothing."""
     import ctypes
     import ctypes.util
 
