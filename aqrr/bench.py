@@ -140,15 +140,10 @@ def learner_rate(
     return updates / max(t_all - t_warm, 1e-9), cache_rows / max(updates, 1)
 
 
-def gradient_step_rate(
-    name: str, E: int, steps: int, device: str = "cpu", replay_fill: int = 1000
-) -> tuple[float, float]:
-    """(gradient steps/s summed over seeds, target-cache net-rows per step) of `Learner.learn` alone for
-    preset `name` with E seeds (target passes, loss, gradient, Adam, target sync and the cache's refresh at
-    a sync) on one fixed batch, with all K snapshots in use: what `learner_rate` would reach if the env,
-    acting, storing and replay sampling cost nothing. Replay holds `replay_fill` transitions per seed, for
-    the cache's refresh to cover: about what it holds during learner_rate's timed steps. The median of
-    five timings of `steps` steps each."""
+def _fixed_batch_learner(name: str, E: int, device: str, replay_fill: int):
+    """A Learner for preset `name` with E seeds, all K snapshots in use and replay holding `replay_fill`
+    transitions per seed (for the target cache's refresh to cover), and one fixed batch as sampling would
+    give it; for timing `Learner.learn` alone."""
     from aqrr.learner import Learner
     from aqrr.replay import with_states
 
@@ -171,9 +166,52 @@ def gradient_step_rate(
     if cfg.target_cache:  # as sampled from the cache
         batch["next_q"] = learner.snapshot_q(batch["next_obs"]).transpose(1, 2)
     batch = {k: v.to(device) for k, v in with_states(batch).items()}  # states: as Ring.gather makes them
-    active = torch.ones(E, dtype=torch.bool, device=device)
+    return learner, batch, torch.ones(E, dtype=torch.bool, device=device)
+
+
+def gradient_step_rate(
+    name: str, E: int, steps: int, device: str = "cpu", replay_fill: int = 1000
+) -> tuple[float, float]:
+    """(gradient steps/s summed over seeds, target-cache net-rows per step) of `Learner.learn` alone for
+    preset `name` with E seeds (target passes, loss, gradient, Adam, target sync and the cache's refresh at
+    a sync) on one fixed batch, with all K snapshots in use: what `learner_rate` would reach if the env,
+    acting, storing and replay sampling cost nothing. Replay holds `replay_fill` transitions per seed, for
+    the cache's refresh to cover: about what it holds during learner_rate's timed steps. The median of
+    five timings of `steps` steps each."""
+    learner, batch, active = _fixed_batch_learner(name, E, device, replay_fill)
     times = _timings(lambda: learner.learn(active, batch), warm=3, repeats=steps)
     return E * steps / sorted(times)[2], learner.cache_rows / (E * (3 + 5 * steps))
+
+
+def matmul_profile(name: str, E: int, steps: int, replay_fill: int = 1000) -> dict:
+    """Where `Learner.learn`'s time goes, on the CPU, by torch's profiler over `steps` steps on the fixed
+    batch of `gradient_step_rate`: the seconds per step spent in its batched matmuls (aten::bmm) and in
+    all of its ops, and the FLOPs per step of those matmuls as their shapes say (2·n·m·k·p each; the first
+    layer's ones column included, since bmm computes it). The profiler adds a little to every op, so the
+    matmuls' share of the step is a slight underestimate; their rate is what they ran at inside the step,
+    caches and all."""
+    from torch.profiler import ProfilerActivity, profile
+
+    learner, batch, active = _fixed_batch_learner(name, E, "cpu", replay_fill)
+    for _ in range(3):
+        learner.learn(active, batch)
+    with profile(activities=[ProfilerActivity.CPU]):  # a process's first profile runs slow: discarded
+        learner.learn(active, batch)
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        for _ in range(steps):
+            learner.learn(active, batch)
+    bmm_s = bmm_flops = 0.0
+    for ev in prof.key_averages(group_by_input_shape=True):
+        if ev.key == "aten::bmm":
+            (n, m, k), (_, _, p) = ev.input_shapes[:2]
+            bmm_s += ev.self_cpu_time_total / 1e6
+            bmm_flops += 2 * n * m * k * p * ev.count
+    all_s = sum(ev.self_cpu_time_total for ev in prof.key_averages()) / 1e6
+    return {
+        "bmm_s_per_step": bmm_s / steps,
+        "ops_s_per_step": all_s / steps,
+        "bmm_flops_per_step": bmm_flops / steps,
+    }
 
 
 def sb3_rate(steps: int) -> float | None:
@@ -210,13 +248,17 @@ def sb3_rate(steps: int) -> float | None:
 def run_bench(
     quick: bool = False, as_json: bool = False, device: str = "cpu", seeds=(1, 10, 100), workers: int = 1
 ) -> dict:
-    """The whole benchmark. E > 1 is measured in one process, then with `workers` processes; the FLOP
-    utilisation of a `workers`-process figure is against the matmul reference with as many threads."""
+    """The whole benchmark. E > 1 is measured in one process, then with `workers` processes; each FLOP
+    utilisation is against the matmul reference with as many threads as the measured processes use
+    together (with --threads 1: one, and one per worker)."""
     from aqrr.envbench import benchmark_env
 
     steps = {1: 200, 10: 100, 100: 30} if quick else {1: 3000, 10: 1500, 100: 400}
     counts = sorted({1, workers})
-    reference = {w: matmul_reference(threads=w) for w in counts}
+    # The reference gets as many threads as the measured processes use together: train gives each of w
+    # workers torch.get_num_threads() // w threads, at least one.
+    threads = {w: w * max(1, torch.get_num_threads() // w) for w in counts}
+    reference = {w: matmul_reference(threads=threads[w]) for w in counts}
     results = []
     for name in ("ddqn", "aqrr"):
         for E in seeds:
@@ -258,10 +300,15 @@ def run_bench(
                 )
     env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000, repeats=5)
     # Measured again at the end, keeping the higher: a reference slowed by load would flatter the utilisation.
-    reference = {w: max(reference[w], matmul_reference(threads=w)) for w in counts}
+    reference = {w: max(reference[w], matmul_reference(threads=threads[w])) for w in counts}
     for c in step_only:
         flops = update_flops(preset(c["preset"]), acting=False, cache_rows=c["target_cache_rows_per_update"])
         c["flop_utilization"] = c["gradient_steps_per_s"] * flops / reference[c["workers"]]
+        if device == "cpu" and c["workers"] == 1:
+            # Where the step's time goes: its batched matmuls' share, and their rate inside it.
+            prof = matmul_profile(c["preset"], c["seeds"], 10 if quick else 40)
+            c["matmul_share_of_step"] = prof["bmm_s_per_step"] / prof["ops_s_per_step"]
+            c["matmul_flop_utilization"] = prof["bmm_flops_per_step"] / prof["bmm_s_per_step"] / reference[1]
     for r in results:
         r["flops_per_update"] = update_flops(
             preset(r["preset"]), cache_rows=r["target_cache_rows_per_update"]
@@ -278,7 +325,7 @@ def run_bench(
         "machine": machine(),
         "device": device,
         "matmul_reference_flops": reference[1],
-        "matmul_reference_flops_by_threads": {str(w): v for w, v in reference.items()},
+        "matmul_reference_flops_by_threads": {str(threads[w]): v for w, v in reference.items()},
         "results": results,
         "gradient_step_only": step_only,
         "env_steps_per_s": env,
@@ -298,7 +345,9 @@ def run_bench(
         print(json.dumps(report, indent=2))
     else:
         sb3_text = "not installed" if sb3 is None else f"{sb3:,.0f} env-steps/s"
-        refs = ", ".join(f"{v / 1e9:.1f} GFLOP/s ({w} thread{'s' * (w > 1)})" for w, v in reference.items())
+        refs = ", ".join(
+            f"{reference[w] / 1e9:.1f} GFLOP/s ({n} thread{'s' * (n > 1)})" for w, n in threads.items()
+        )
         print(
             f"matmul reference: {refs}; vector env (N=100, random): "
             f"{env['env_steps_per_s']:,.0f} env-steps/s; SB3 DQN: {sb3_text}"
@@ -309,6 +358,11 @@ def run_bench(
                 f"{c['gradient_steps_per_s']:12,.0f} gradient steps/s alone   "
                 f"FLOP utilisation {c['flop_utilization']:.1%}"
             )
+            if "matmul_share_of_step" in c:
+                print(
+                    f"      its batched matmuls: {c['matmul_share_of_step']:.0%} of its time, at "
+                    f"{c['matmul_flop_utilization']:.0%} of the matmul reference"
+                )
         for k, v in report.items():
             if k.startswith("aqrr_e100"):
                 print(f"{k}: {v:.1f}x")

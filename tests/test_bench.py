@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from aqrr.bench import gradient_step_rate, update_flops
+from aqrr.bench import gradient_step_rate, matmul_profile, update_flops
 from aqrr.config import PRESETS, preset
 
 
@@ -61,3 +61,15 @@ def test_gradient_step_timing_runs_every_preset(name):
     # e.g. the classified pools' routing; ecms_ddqn once failed here for want of it.
     rate, cache_rows = gradient_step_rate(name, E=2, steps=1)
     assert math.isfinite(rate) and cache_rows == 0  # 8 steps, no sync yet
+
+
+def test_matmul_profile_counts_every_matmul_of_a_step_by_hand():
+    # One step with the target cache: the online net on s and s' (2B rows, ones-extended input), then the
+    # written-out backward on the B rows of s (weight gradients of all three layers, input gradients of the
+    # top two). No sync falls in the profiled steps, so no cache refresh.
+    E, B = 3, 128
+    per_row = 2 * (11 * 64 + 64 * 64 + 64 * 5)  # one row through the net, the ones column included
+    backward = B * per_row + 2 * B * (5 * 64 + 64 * 64)  # weight gradients, then the two input gradients
+    prof = matmul_profile("ddqn", E=E, steps=2)
+    assert prof["bmm_flops_per_step"] == E * (2 * B * per_row + backward)
+    assert 0 < prof["bmm_s_per_step"] < prof["ops_s_per_step"]
