@@ -184,12 +184,12 @@ def gradient_step_rate(
 
 
 def matmul_profile(name: str, E: int, steps: int, replay_fill: int = 1000) -> dict:
-    """Where `Learner.learn`'s time goes, on the CPU, by torch's profiler over `steps` steps on the fixed
-    batch of `gradient_step_rate`: the seconds per step spent in its batched matmuls (aten::bmm) and in
-    all of its ops, and the FLOPs per step of those matmuls as their shapes say (2·n·m·k·p each; the first
-    layer's ones column included, since bmm computes it). The profiler adds a little to every op, so the
-    matmuls' share of the step is a slight underestimate; their rate is what they ran at inside the step,
-    caches and all."""
+    """Where `Learner.learn`'s time goes, on the CPU, by torch's profiler on the fixed batch of
+    `gradient_step_rate`: the seconds per step spent in its batched matmuls (aten::bmm) and in all of its
+    ops, each the median of five windows of `steps` steps, and the FLOPs per step of those matmuls as their
+    shapes say (2·n·m·k·p each; the first layer's ones column included, since bmm computes it). The
+    profiler adds a little to every op, so the matmuls' share of the step is a slight underestimate; their
+    rate is what they ran at inside the step, caches and all."""
     from torch.profiler import ProfilerActivity, profile
 
     learner, batch, active = _fixed_batch_learner(name, E, "cpu", replay_fill)
@@ -197,21 +197,21 @@ def matmul_profile(name: str, E: int, steps: int, replay_fill: int = 1000) -> di
         learner.learn(active, batch)
     with profile(activities=[ProfilerActivity.CPU]):  # a process's first profile runs slow: discarded
         learner.learn(active, batch)
-    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
-        for _ in range(steps):
-            learner.learn(active, batch)
-    bmm_s = bmm_flops = 0.0
-    for ev in prof.key_averages(group_by_input_shape=True):
-        if ev.key == "aten::bmm":
-            (n, m, k), (_, _, p) = ev.input_shapes[:2]
-            bmm_s += ev.self_cpu_time_total / 1e6
-            bmm_flops += 2 * n * m * k * p * ev.count
-    all_s = sum(ev.self_cpu_time_total for ev in prof.key_averages()) / 1e6
-    return {
-        "bmm_s_per_step": bmm_s / steps,
-        "ops_s_per_step": all_s / steps,
-        "bmm_flops_per_step": bmm_flops / steps,
-    }
+    windows = []
+    for _ in range(5):
+        with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+            for _ in range(steps):
+                learner.learn(active, batch)
+        bmm_s = bmm_flops = 0.0
+        for ev in prof.key_averages(group_by_input_shape=True):
+            if ev.key == "aten::bmm":
+                (n, m, k), (_, _, p) = ev.input_shapes[:2]
+                bmm_s += ev.self_cpu_time_total / 1e6
+                bmm_flops += 2 * n * m * k * p * ev.count
+        all_s = sum(ev.self_cpu_time_total for ev in prof.key_averages()) / 1e6
+        windows.append((bmm_s / steps, all_s / steps, bmm_flops / steps))
+    bmm_s, all_s, flops = (sorted(column)[2] for column in zip(*windows, strict=True))
+    return {"bmm_s_per_step": bmm_s, "ops_s_per_step": all_s, "bmm_flops_per_step": flops}
 
 
 def sb3_rate(steps: int) -> float | None:
@@ -306,7 +306,7 @@ def run_bench(
         c["flop_utilization"] = c["gradient_steps_per_s"] * flops / reference[c["workers"]]
         if device == "cpu" and c["workers"] == 1:
             # Where the step's time goes: its batched matmuls' share, and their rate inside it.
-            prof = matmul_profile(c["preset"], c["seeds"], 10 if quick else 40)
+            prof = matmul_profile(c["preset"], c["seeds"], 2 if quick else 20)
             c["matmul_share_of_step"] = prof["bmm_s_per_step"] / prof["ops_s_per_step"]
             c["matmul_flop_utilization"] = prof["bmm_flops_per_step"] / prof["bmm_s_per_step"] / reference[1]
     for r in results:
