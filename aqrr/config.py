@@ -106,6 +106,13 @@ class Config:
             self.redistribution in REDISTRIBUTION_MODES,
             f"redistribution must be one of {', '.join(REDISTRIBUTION_MODES)}, got {self.redistribution!r}",
         )
+        # r' is already the discounted return to the episode's end: an n-step sum of r' would count the
+        # future n times over (and the paper defines r' for one-step transitions only).
+        need(
+            self.redistribution == "off" or self.n_step == 1,
+            f"redistribution={self.redistribution!r} takes n_step=1 (r' is already the return to the "
+            f"episode's end), got n_step={self.n_step}",
+        )
         need(
             self.selection in SELECTION_MODES,
             f"selection must be one of {', '.join(SELECTION_MODES)}, got {self.selection!r}",

@@ -138,9 +138,19 @@ def test_stacked_adam_matches_torch_adam_per_seed_with_masks(compact_grads):
             assert torch.equal(p[e], r.detach())
 
 
-@pytest.mark.parametrize("selection", ["uniform", "reward_prioritized"])
-def test_batched_learning_equals_separate_learners(selection):
-    """E seeds in one learner, some sitting steps out, against E lone learners fed the same batches."""
+# Which of 5 seeds learn at each step. One seed out: all computed, its update discarded. Most out: the active
+# ones computed alone.
+MASKS = [
+    [1, 1, 1, 1, 1],
+    [1, 0, 1, 1, 1],
+    [0, 1, 0, 0, 1],
+    [1, 1, 1, 1, 1],
+    [0, 0, 1, 0, 0],
+    [1, 1, 1, 0, 1],
+]
+
+
+def _together_and_alone(selection: str = "uniform"):
     cfg = Config(
         hidden=(8, 8),
         avg_k=2,
@@ -153,17 +163,15 @@ def test_batched_learning_equals_separate_learners(selection):
     seeds = [3, 4, 5, 6, 7]
     together = Learner(cfg, seeds, obs_dim=3, n_actions=2)
     together.chunk = 2
-    alone = [Learner(cfg, [s], obs_dim=3, n_actions=2) for s in seeds]
+    return together, [Learner(cfg, [s], obs_dim=3, n_actions=2) for s in seeds]
+
+
+def test_batched_learning_equals_separate_learners():
+    """E seeds in one learner, some sitting steps out, against E lone learners fed the same batches (given,
+    so no selection rule is involved: the next test samples)."""
+    together, alone = _together_and_alone()
+    masks = MASKS
     g = torch.Generator().manual_seed(0)
-    # One seed out: all computed, its update discarded. Most out: the active ones computed alone.
-    masks = [
-        [1, 1, 1, 1, 1],
-        [1, 0, 1, 1, 1],
-        [0, 1, 0, 0, 1],
-        [1, 1, 1, 1, 1],
-        [0, 0, 1, 0, 0],
-        [1, 1, 1, 0, 1],
-    ]
     for mask in masks:
         batch = {
             "obs": torch.randn(5, 4, 3, generator=g),
@@ -183,6 +191,35 @@ def test_batched_learning_equals_separate_learners(selection):
                 assert loss[e] == 0
     for e, single in enumerate(alone):
         assert together.grad_steps[e] == single.grad_steps[0] == sum(m[e] for m in masks)
+        assert torch.allclose(together.flat[e], single.flat[0], atol=1e-6)
+        assert torch.allclose(together.snap_flat[e], single.snap_flat[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("selection", ["uniform", "reward_prioritized", "classified"])
+def test_batched_sampling_and_learning_equal_separate_learners(selection):
+    """As above, but each batch is drawn from replay by the selection rule, from each seed's own stream: E
+    seeds sampled together draw what E lone learners holding the same transitions draw."""
+    together, alone = _together_and_alone(selection)
+    rng = np.random.default_rng(0)
+    n = 12  # transitions per seed
+    data = {
+        "obs": rng.standard_normal((5 * n, 3)).astype(np.float32),
+        "action": rng.integers(0, 2, 5 * n),
+        "reward": rng.standard_normal(5 * n).astype(np.float32),
+        "next_obs": rng.standard_normal((5 * n, 3)).astype(np.float32),
+        "discount": rng.random(5 * n).astype(np.float32),
+        "obstacle": rng.random(5 * n) < 0.4,
+    }
+    together.store(np.repeat(np.arange(5), n), data)
+    for e, single in enumerate(alone):
+        single.store(np.zeros(n, np.int64), {k: v[e * n : (e + 1) * n] for k, v in data.items()})
+    for mask in MASKS:
+        loss = together.learn(torch.tensor(mask, dtype=torch.bool))
+        for e, single in enumerate(alone):
+            if mask[e]:
+                single_loss = single.learn(torch.ones(1, dtype=torch.bool))
+                assert torch.allclose(loss[e], single_loss[0], atol=1e-6)
+    for e, single in enumerate(alone):
         assert torch.allclose(together.flat[e], single.flat[0], atol=1e-6)
         assert torch.allclose(together.snap_flat[e], single.snap_flat[0], atol=1e-6)
 

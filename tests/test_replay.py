@@ -40,18 +40,18 @@ def run_episode(stager, length, end, rewards=None, E=1):
 @pytest.mark.parametrize("end", ["terminated", "truncated"])
 def test_n_step_returns_by_formula(n, length, end):
     gamma = 0.5
+    rewards = [3.0**t for t in range(length)]  # all different, so a sum over the wrong steps shows
     stager = EpisodeStager(1, 10, 1, n, gamma, "off")
-    _, b = run_episode(stager, length, end)
-    order = np.argsort(b["obs"][:, 0])
-    assert np.array_equal(b["obs"][order, 0], np.arange(length))  # every step stored exactly once
-    for i, t in enumerate(order):
+    _, b = run_episode(stager, length, end, rewards)
+    steps = b["obs"][:, 0].astype(int)  # obs = the step index
+    assert sorted(steps) == list(range(length))  # every step stored exactly once
+    for row, t in enumerate(steps):
         m = min(n, length - t)  # the window stops at the episode's end
-        assert b["reward"][t] == pytest.approx(sum(gamma**k for k in range(m)))
-        assert b["next_obs"][t, 0] == t + m
+        assert b["reward"][row] == pytest.approx(sum(gamma**k * rewards[t + k] for k in range(m)))
+        assert b["next_obs"][row, 0] == t + m
         reaches_end = t + m == length
         expected_discount = 0.0 if (reaches_end and end == "terminated") else gamma**m
-        assert b["discount"][t] == pytest.approx(expected_discount)
-        del i
+        assert b["discount"][row] == pytest.approx(expected_discount)
 
 
 def test_without_redistribution_transitions_enter_after_n_minus_1_steps():
@@ -182,9 +182,16 @@ def test_reward_prioritized_proportions_and_determinism():
 
 @pytest.mark.parametrize("h,expected_top", [(0.0, 0), (1.0, 8), (0.25, 2), (0.3125, 3)])  # 8*0.3125 = 2.5
 def test_reward_prioritized_extremes_and_half_up(h, expected_top):
-    rewards = torch.arange(12.0)[None]
-    pick = reward_prioritized(rewards, batch=8, top_h=h, keys=_keys(rewards, 8, h, 0))
-    assert pick[0, :expected_top].tolist() == list(range(11, 11 - expected_top, -1))
+    rewards = torch.arange(12.0)[None]  # candidate i has reward i
+    keys = _keys(rewards, 8, h, 0)
+    pick = reward_prioritized(rewards, batch=8, top_h=h, keys=keys)
+    top = list(range(11, 11 - expected_top, -1))
+    assert pick[0, :expected_top].tolist() == top
+    # The fill: the rest of the candidates (by reward, descending) taken in the order of their keys.
+    rest = list(range(11 - expected_top, -1, -1))
+    fill = [rest[i] for i in np.argsort(keys[0].numpy(), kind="stable")[: 8 - expected_top]]
+    assert pick[0, expected_top:].tolist() == fill
+    assert len(set(pick[0].tolist())) == 8  # without replacement
 
 
 def test_reward_prioritized_compiled_equals_torch():

@@ -1,6 +1,6 @@
 """The training loop end to end on the path-planning env: presets, seeds, resume, bad input, divergence."""
 
-import contextlib
+import collections
 import json
 
 import numpy as np
@@ -29,6 +29,26 @@ def test_every_preset_trains_a_few_hundred_steps(name):
     assert np.allclose(
         ep["path_length"], ep["steps"] * 0.4, atol=0.4 + 1e-6
     )  # at most the collision step lost
+
+
+@pytest.mark.parametrize("name", ["ddqn", "ms_ddqn", "redist_only"])
+def test_each_step_is_stored_once_and_the_reset_step_never(monkeypatch, name):
+    """Under NEXT_STEP autoreset the step after an episode's end only resets the env: it must not be stored.
+    Over a whole run, each seed stores one transition per step of its episodes, and nothing else."""
+    from aqrr.learner import Learner
+
+    stored = collections.Counter()
+    real_store = Learner.store
+
+    def counting_store(self, e_idx, batch):
+        stored.update(e_idx.tolist())
+        return real_store(self, e_idx, batch)
+
+    monkeypatch.setattr(Learner, "store", counting_store)
+    cfg = preset(name).replace(episodes=3, **SMALL)
+    result = train(cfg, [5, 6, 7], scenario="random", progress=False)
+    steps = result.episodes.groupby("seed")["steps"].sum()
+    assert [stored[i] for i in range(3)] == [int(steps[s]) for s in (5, 6, 7)]
 
 
 def _no_wall(df: pd.DataFrame) -> pd.DataFrame:
@@ -133,19 +153,18 @@ BAD = [
     (["--set", "avg_k=0"], "avg_k"),
     (["--set", "batch_size=30000"], "batch_size"),
     (["--set", "colour=red"], "unknown config field"),
+    (["--variant", "redist_only", "--set", "n_step=3"], "takes n_step=1"),
 ]
 
 
 @pytest.mark.parametrize("args,message", BAD)
 def test_cli_rejects_bad_input_in_one_line(tmp_path, capsys, args, message):
     out = tmp_path / "run"
-    with (
-        pytest.raises(SystemExit)
-        if args[0] in ("--seeds", "--episodes", "--workers")
-        else contextlib.nullcontext()
-    ):
+    try:
         code = main(["train", "--out", str(out), "--quiet", *args])
-        assert code == 2
+    except SystemExit as exit_:  # argparse's own checks (--seeds, --episodes, --workers) exit
+        code = exit_.code
+    assert code == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not out.exists()  # nothing half-written
