@@ -18,9 +18,11 @@ _LAZY = {
 
 
 def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
+    import importlib
 
+    if name in _LAZY:
         module, attr = _LAZY[name]
         return getattr(importlib.import_module(module), attr)
+    if name == "evaluate":  # the module, imported on first use like the rest
+        return importlib.import_module("aqrr.evaluate")
     raise AttributeError(f"module 'aqrr' has no attribute {name!r}")

@@ -251,8 +251,10 @@ def run_bench(
     """The whole benchmark. E > 1 is measured in one process, then with `workers` processes; each FLOP
     utilisation is against the matmul reference with as many threads as the measured processes use
     together (with --threads 1: one, and one per worker)."""
+    from aqrr.config import check_device
     from aqrr.envbench import benchmark_env
 
+    check_device(device)
     steps = {1: 200, 10: 100, 100: 30} if quick else {1: 3000, 10: 1500, 100: 400}
     counts = sorted({1, workers})
     # The reference gets as many threads as the measured processes use together: train gives each of w

@@ -36,28 +36,31 @@ def _override(text: str) -> tuple[str, str]:
 
 
 def _parse_overrides(cfg, pairs):
-    """--set gamma=0.9 --set hidden=64,64: values are parsed by the type of the config field."""
-    fields = cfg.to_dict()
+    """--set gamma=0.9 --set hidden=64,64: values are parsed by the declared type of the config field."""
+    import dataclasses
+
+    types = {f.name: str(f.type) for f in dataclasses.fields(cfg)}
     out = {}
     for key, value in pairs:
-        if key not in fields:
-            raise ConfigError(f"unknown config field {key!r}; fields: {', '.join(fields)}")
-        current = fields[key]
+        if key not in types:
+            raise ConfigError(f"unknown config field {key!r}; fields: {', '.join(types)}")
+        kind = types[key]
         try:
-            if isinstance(current, bool):
+            if kind == "bool":
                 if value.lower() not in ("true", "false", "1", "0"):
                     raise ValueError
                 out[key] = value.lower() in ("true", "1")
-            elif isinstance(current, int):
+            elif kind == "int":
                 out[key] = int(value)
-            elif isinstance(current, float):
+            elif kind == "float":
                 out[key] = float(value)
-            elif isinstance(current, list):
+            elif kind.startswith("tuple"):
                 out[key] = tuple(int(v) for v in value.split(","))
             else:
                 out[key] = value
         except ValueError:
-            raise ConfigError(f"{key}: cannot read {value!r} as {type(current).__name__}") from None
+            shown = "comma-separated ints" if kind.startswith("tuple") else kind
+            raise ConfigError(f"{key}: cannot read {value!r} as {shown}") from None
     return cfg.replace(**out)
 
 
@@ -78,14 +81,17 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser(
         "train",
         help="train one variant on one scenario, all seeds at once",
-        description="Train SEEDS seeds (0..SEEDS-1, or --seed-list) of one variant in lockstep. "
-        "Writes config.json, episodes.parquet, weights.pt, checkpoint.pt, traces.json and "
-        "metrics.json into --out. With --workers N the seeds are split over N processes, each with "
-        "its run directory and checkpoint under --out/shards/; the result is the same for any N.",
+        description="Train --seeds N seeds (--seed-offset .. --seed-offset + N - 1) of one variant in "
+        "lockstep. Writes config.json, episodes.parquet, weights.pt, checkpoint.pt, traces.json and "
+        "metrics.json into --out; a fresh run (no --resume) replaces the checkpoints an earlier run left "
+        "there. With --workers N the seeds are split over N processes, each with its run directory and "
+        "checkpoint under --out/shards/; the result is the same for any N.",
     )
     t.add_argument("--variant", default="aqrr", help=f"preset: {', '.join(PRESETS)} (default aqrr)")
     t.add_argument("--scenario", default="fixed", help="fixed or random (default fixed)")
-    t.add_argument("--seeds", type=_positive, default=1, help="number of seeds, 0..N-1 (default 1)")
+    t.add_argument(
+        "--seeds", type=_positive, default=1, help="number of seeds, from --seed-offset on (default 1)"
+    )
     t.add_argument("--seed-offset", type=int, default=0, help="first seed (default 0)")
     t.add_argument(
         "--episodes", type=_positive, default=None, help="episodes per seed (default: the preset's, 100)"
@@ -134,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("run", type=Path, help="run directory written by `aqrr train`")
     e.add_argument("--scenario", default=None, help="fixed or random (default: the run's)")
     e.add_argument("--maps", type=_positive, default=100, help="held-out random maps (default 100)")
-    e.add_argument("--device", default="cpu")
+    e.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     e.add_argument("--out", type=Path, default=None, help="write the table here (.csv or .parquet)")
 
     b = sub.add_parser(
@@ -150,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--quick", action="store_true", help="fewer steps: under a minute")
     b.add_argument("--json", action="store_true", help="print the results as JSON")
-    b.add_argument("--device", default="cpu")
+    b.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     b.add_argument(
         "--seeds", type=_positive, nargs="*", default=[1, 10, 100], help="E values (default 1 10 100)"
     )
@@ -191,31 +197,38 @@ def _train(args) -> None:
 
 
 def _evaluate(args) -> None:
+    import pandas as pd
+
     from aqrr.evaluate import evaluate, held_out_map_seeds
+    from aqrr.learner import check_out
 
     run_config = args.run / "config.json"
     if not run_config.exists():
         raise ConfigError(f"{args.run} is not a run directory (no config.json)")
-    scenario = args.scenario or json.loads(run_config.read_text())["scenario"]
-    if args.out is not None and args.out.suffix not in (".csv", ".parquet"):
-        raise ConfigError(f"--out must end in .csv or .parquet, got {args.out.name}")
+    try:
+        scenario = args.scenario or json.loads(run_config.read_text())["scenario"]
+    except (ValueError, KeyError, TypeError):
+        raise ConfigError(f"{run_config} is not a run record of aqrr train (no scenario in it)") from None
+    if args.out is not None:
+        if args.out.suffix not in (".csv", ".parquet"):
+            raise ConfigError(f"--out must end in .csv or .parquet, got {args.out.name}")
+        if args.out.is_dir():
+            raise ConfigError(f"--out {args.out} is a directory; give a file name ending in .csv or .parquet")
+        check_out(args.out, "--out", file=True)
     result = evaluate(args.run, scenario, held_out_map_seeds(args.maps), device=args.device)
     t = result.table
-    print(
-        json.dumps(
-            {
-                "rollouts": len(t),
-                "success_rate": float(t["success"].mean()),
-                "collision_rate": float(t["collision"].mean()),
-                "median_optimality_ratio": float(t["optimality_ratio"].median()),
-                "mean_steps": float(t["steps"].mean()),
-            },
-            indent=2,
-        )
-    )
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         t.to_csv(args.out, index=False) if args.out.suffix == ".csv" else t.to_parquet(args.out, index=False)
+    ratio = t["optimality_ratio"].median()  # NaN when no rollout succeeded: null in the JSON
+    summary = {
+        "rollouts": len(t),
+        "success_rate": float(t["success"].mean()),
+        "collision_rate": float(t["collision"].mean()),
+        "median_optimality_ratio": None if pd.isna(ratio) else float(ratio),
+        "mean_steps": float(t["steps"].mean()),
+    }
+    print(json.dumps(summary, indent=2))
 
 
 def main(argv=None) -> int:

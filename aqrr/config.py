@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -118,7 +119,10 @@ class Config:
             f"selection must be one of {', '.join(SELECTION_MODES)}, got {self.selection!r}",
         )
         need(self.target_sync >= 1, f"target_sync (C) must be >= 1, got {self.target_sync}")
-        need(self.expand_c >= 1.0, f"expand_c (c) must be >= 1, got {self.expand_c}")
+        need(
+            math.isfinite(self.expand_c) and self.expand_c >= 1.0,
+            f"expand_c (c) must be a finite number >= 1, got {self.expand_c}",
+        )
         need(0.0 <= self.top_h <= 1.0, f"top_h (h) must be in [0, 1], got {self.top_h}")
         need(
             0.0 <= self.ecms_share_min <= self.ecms_share_max <= 1.0,
@@ -128,7 +132,7 @@ class Config:
             0.0 <= self.ecms_loss_decay < 1.0,
             f"ecms_loss_decay must be in [0, 1), got {self.ecms_loss_decay}",
         )
-        need(self.lr > 0, f"lr must be > 0, got {self.lr}")
+        need(math.isfinite(self.lr) and self.lr > 0, f"lr must be a finite number > 0, got {self.lr}")
         need(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
         need(self.buffer_size >= 1, f"buffer_size must be >= 1, got {self.buffer_size}")
         need(
@@ -206,3 +210,14 @@ def preset(name: str) -> Config:
     if name not in PRESETS:
         raise ConfigError(f"unknown variant {name!r}; choose one of: {', '.join(PRESETS)}")
     return PRESETS[name]
+
+
+def check_device(device: str) -> None:
+    """The devices the learner runs on: "cpu", and "cuda" or "cuda:N" where CUDA is available."""
+    if device != "cpu" and not re.fullmatch(r"cuda(:\d+)?", device):
+        raise ConfigError(f"unknown device {device!r}; use cpu or cuda (cuda:N)")
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device {device!r} requested but CUDA is not available; use --device cpu")

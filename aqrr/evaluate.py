@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from aqrr.config import ConfigError
+from aqrr.config import ConfigError, check_device
 from aqrr.nets import q_values
 
 HELD_OUT_BASE = 2**31
@@ -34,7 +34,14 @@ def load_weights(run_dir: str | Path, device="cpu") -> dict:
     path = Path(run_dir) / "weights.pt"
     if not path.exists():
         raise ConfigError(f"no weights.pt in {run_dir}: train first (aqrr train --out {run_dir})")
-    return torch.load(path, weights_only=False, map_location=device)
+    check_device(str(device))
+    try:
+        w = torch.load(path, weights_only=False, map_location=device)
+    except Exception as err:  # a truncated or foreign file: say which, not a traceback
+        raise ConfigError(f"{path} is not a weights file of aqrr train ({type(err).__name__})") from None
+    if not isinstance(w, dict) or not {"params", "seeds", "config"} <= set(w):
+        raise ConfigError(f"{path} is not a weights file of aqrr train (no params, seeds and config)")
+    return w
 
 
 def evaluate(

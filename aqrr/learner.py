@@ -13,6 +13,7 @@ import json
 import math
 import os
 import pickle
+import shutil
 import time
 import traceback
 from dataclasses import dataclass
@@ -24,7 +25,7 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from aqrr.config import Config, ConfigError
+from aqrr.config import Config, ConfigError, check_device
 from aqrr.nets import StackedAdam, flatten, forward, init_params, q_values, td_loss_grad, unflatten, with_ones
 from aqrr.replay import EpisodeStager, Replay, with_states
 from aqrr.streams import SeedStreams
@@ -70,6 +71,7 @@ class Learner:
 
     def __init__(self, cfg: Config, seeds, obs_dim: int, n_actions: int, device="cpu"):
         self.cfg, self.device = cfg, torch.device(device)
+        self.seeds = [int(s) for s in seeds]
         E, K = len(seeds), cfg.avg_k
         self.sizes = (obs_dim, *cfg.hidden, n_actions)
         self.flat = flatten(init_params(seeds, self.sizes, device))
@@ -228,7 +230,7 @@ class Learner:
         if not bool(torch.isfinite(per_seed).all()):
             bad = torch.nonzero(~torch.isfinite(per_seed)).flatten()
             bad = (bad if rows is None else rows[bad]).tolist()
-            raise TrainingDiverged(f"loss is NaN or inf for seed index(es) {bad}")
+            raise TrainingDiverged(f"loss is NaN or inf for seed(s) {[self.seeds[e] for e in bad]}")
         self.opt.step([grads], active)  # the chunks' gradients, unstacked
         self.grad_steps += active.long()
         self._sync(active & (self.grad_steps % self.cfg.target_sync == 0))
@@ -334,9 +336,28 @@ def check_seeds(seeds) -> list[int]:
         raise ConfigError("seeds must be a non-empty list of integers")
     if len(set(seeds)) != len(seeds):
         raise ConfigError("seeds must be distinct")
-    if min(seeds) < 0:
-        raise ConfigError("seeds must be >= 0")
+    if min(seeds) < 0 or max(seeds) >= 2**32:
+        raise ConfigError("seeds must be in [0, 2**32)")
     return seeds
+
+
+def check_out(out: Path | None, what: str = "--out", file: bool = False) -> None:
+    """A directory (or, with file=True, a file) we may create or write: the nearest existing of it (for a
+    file, of its parents) must be a directory."""
+    if out is None:
+        return
+    for p in out.parents if file else (out, *out.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise ConfigError(f"{what} {out}: {p} is a file, not a directory")
+            return
+
+
+def _clear_checkpoints(out: Path) -> None:
+    """A fresh run replaces the checkpoints an earlier run left in `out`, so that a later --resume can only
+    continue this one (a stale shards/ would also claim another worker count)."""
+    (out / "checkpoint.pt").unlink(missing_ok=True)
+    shutil.rmtree(out / "shards", ignore_errors=True)
 
 
 def _run_record(cfg: Config, seeds, scenario: str, env_id: str, device: str) -> dict:
@@ -400,12 +421,12 @@ def train(
     result is the same as with one worker, only the wall-clock fields differ.
     """
     seeds = check_seeds(seeds)
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError("device 'cuda' requested but CUDA is not available; use --device cpu")
+    check_device(device)
     if not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"workers must be an integer >= 1, got {workers!r}")
     workers = min(workers, len(seeds))
     out = Path(out) if out is not None else None
+    check_out(out)
     if resume and out is not None:
         _check_resume_layout(out, workers)
     if workers > 1:
@@ -460,6 +481,8 @@ def train(
     else:
         obs, _ = env.reset(seed=seeds)
     if out is not None:
+        if not resume:
+            _clear_checkpoints(out)
         out.mkdir(parents=True, exist_ok=True)
         _atomic_write(out / "config.json", lambda p: p.write_text(json.dumps(run, indent=2)))
 
@@ -633,9 +656,19 @@ def _train_sharded(seeds, out, workers: int, dims, progress: bool, shard_args: d
     threads = max(1, torch.get_num_threads() // workers)
     t0 = time.perf_counter()
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
         run = _run_record(cfg, seeds, *(shard_args[k] for k in ("scenario", "env_id", "device")))
-        _atomic_write(out / "config.json", lambda p: p.write_text(json.dumps(run, indent=2)))
+        saved = out / "config.json"
+        if shard_args["resume"] and saved.exists():  # checked here, before config.json is rewritten
+            old, new = json.loads(saved.read_text()), json.loads(json.dumps(run))
+            if old != new:
+                diff = sorted(k for k in new if old.get(k) != new[k])
+                if "config" in diff:
+                    diff += [k for k in new["config"] if old.get("config", {}).get(k) != new["config"][k]]
+                raise ConfigError(f"--resume: {out} holds a run with a different setup ({', '.join(diff)})")
+        elif not shard_args["resume"]:
+            _clear_checkpoints(out)
+        out.mkdir(parents=True, exist_ok=True)
+        _atomic_write(saved, lambda p: p.write_text(json.dumps(run, indent=2)))
     queue = ctx.Queue()
     procs = []
     for k, group in enumerate(groups):

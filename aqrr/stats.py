@@ -177,7 +177,8 @@ def ratio_ci(x, y, **kw) -> Estimate:
 
 
 def mean_band(x: np.ndarray, *, confidence: float = CONFIDENCE, n_resamples: int = 2000, seed: int = 0):
-    """Per-column mean and percentile bootstrap band of a [seeds, T] array (learning-curve bands).
+    """Per-column mean and percentile bootstrap band of a [seeds, T] array (learning-curve bands): every
+    column's seeds resampled by ``scipy.stats.bootstrap``, all columns in one vectorised call.
 
     Returns (mean, low, high), each of shape [T]. With a single seed the band collapses onto the mean.
     """
@@ -185,12 +186,18 @@ def mean_band(x: np.ndarray, *, confidence: float = CONFIDENCE, n_resamples: int
     mean = np.nanmean(x, axis=0)
     if x.shape[0] < 2:
         return mean, mean.copy(), mean.copy()
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, x.shape[0], size=(n_resamples, x.shape[0]))
-    boot = np.nanmean(x[idx], axis=1)  # [n_resamples, T]
-    alpha = (1 - confidence) / 2
-    low, high = np.quantile(boot, [alpha, 1 - alpha], axis=0)
-    return mean, low, high
+    res = _st.bootstrap(
+        (x,),
+        lambda a, axis: np.nanmean(a, axis=axis),
+        n_resamples=n_resamples,
+        batch=max(1, min(n_resamples, 10_000_000 // x.size)),
+        vectorized=True,
+        axis=0,
+        confidence_level=confidence,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    )
+    return mean, res.confidence_interval.low, res.confidence_interval.high
 
 
 def per_training(episodes: pd.DataFrame, last: int = 10) -> pd.DataFrame:

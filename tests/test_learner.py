@@ -371,6 +371,13 @@ def test_package_exports_the_learner_api():
 
     assert aqrr.PRESETS["aqrr"].avg_k == 5 and aqrr.train is train
     assert isinstance(aqrr.Config(), Config)
+    # aqrr.evaluate is the module, reachable without importing it by name (a fresh interpreter: here other
+    # tests have imported it already)
+    import subprocess
+    import sys
+
+    code = "import aqrr; assert callable(aqrr.evaluate.evaluate)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
 
 
 # --- the target cache --------------------------------------------------------------------------------

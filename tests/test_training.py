@@ -120,8 +120,8 @@ def test_resume_refuses_a_checkpoint_of_another_format(tmp_path):
 
 def test_divergence_stops_with_a_clear_error_and_keeps_the_checkpoint(tmp_path):
     cfg = preset("ddqn").replace(episodes=50, checkpoint_every=1, lr=1e30, **SMALL)
-    with pytest.raises(TrainingDiverged, match="NaN or inf"):
-        train(cfg, [0], scenario="random", out=tmp_path, progress=False)
+    with pytest.raises(TrainingDiverged, match=r"NaN or inf for seed\(s\) \[3\]"):  # the seed, not its index
+        train(cfg, [3], scenario="random", out=tmp_path, progress=False)
     assert (tmp_path / "checkpoint.pt").exists()
     assert not (tmp_path / "weights.pt").exists()
 
@@ -154,6 +154,10 @@ BAD = [
     (["--set", "batch_size=30000"], "batch_size"),
     (["--set", "colour=red"], "unknown config field"),
     (["--variant", "redist_only", "--set", "n_step=3"], "takes n_step=1"),
+    (["--set", "expand_c=inf"], "expand_c"),
+    (["--set", "hidden=64,x"], "comma-separated ints"),
+    (["--device", "foo"], "unknown device"),
+    (["--seed-offset", str(2**64)], "seeds must be in"),
 ]
 
 
@@ -236,3 +240,63 @@ def test_a_failing_worker_fails_the_run_with_its_error(tmp_path):
         train(cfg, [0, 1], scenario="fixed", out=tmp_path, progress=False, workers=2)
     with pytest.raises(ConfigError, match="workers"):
         train(cfg, [0, 1], progress=False, workers=0)
+
+
+def test_cli_parses_a_field_by_its_declared_type():
+    from aqrr.cli import _parse_overrides
+
+    cfg = _parse_overrides(preset("ddqn"), [("eps_decay_episodes", "45.5"), ("hidden", "8,4")])
+    assert cfg.eps_decay_episodes == 45.5 and cfg.hidden == (8, 4)  # a float field whose default is 90
+
+
+def test_cli_rejects_an_out_that_is_a_file(tmp_path, capsys):
+    (tmp_path / "f").write_text("")
+    for out in (tmp_path / "f", tmp_path / "f" / "run"):
+        assert main(["train", "--out", str(out), "--quiet", "--episodes", "1"]) == 2
+        assert "is a file, not a directory" in capsys.readouterr().err
+
+
+def test_evaluate_cli_on_a_broken_run_or_out_exits_2_in_one_line(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    for config, weights, message in [
+        ("{", None, "not a run record"),
+        ("{}", None, "not a run record"),
+        ('{"scenario": "fixed"}', b"junk", "not a weights file"),
+    ]:
+        (run / "config.json").write_text(config)
+        if weights is not None:
+            (run / "weights.pt").write_bytes(weights)
+        assert main(["evaluate", str(run)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1
+    (tmp_path / "table.csv").mkdir()
+    assert main(["evaluate", str(run), "--out", str(tmp_path / "table.csv")]) == 2
+    assert "is a directory" in capsys.readouterr().err
+
+
+def test_evaluate_cli_writes_null_for_an_undefined_ratio(tmp_path, capsys):
+    cfg = preset("ddqn").replace(episodes=1, **SMALL)
+    train(cfg, [0], out=tmp_path / "run", progress=False)  # one untrained seed on the fixed map
+    assert main(["evaluate", str(tmp_path / "run"), "--out", str(tmp_path / "t.csv")]) == 0
+    summary = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    ratio = pd.read_csv(tmp_path / "t.csv")["optimality_ratio"].median()
+    assert (summary["median_optimality_ratio"] is None) == bool(np.isnan(ratio))
+
+
+def test_a_rejected_resume_with_workers_leaves_the_run_as_it_was(tmp_path):
+    cfg = preset("ddqn").replace(episodes=1, **SMALL)
+    train(cfg, [0, 1], out=tmp_path, progress=False, workers=2)
+    before = (tmp_path / "config.json").read_text()
+    with pytest.raises(ConfigError, match="different setup"):
+        train(cfg.replace(gamma=0.9), [0, 1], out=tmp_path, progress=False, workers=2, resume=True)
+    assert (tmp_path / "config.json").read_text() == before
+
+
+def test_a_fresh_run_replaces_the_checkpoints_an_earlier_run_left(tmp_path):
+    cfg = preset("ddqn").replace(episodes=1, **SMALL)
+    train(cfg, [0, 1], out=tmp_path, progress=False, workers=2)
+    assert (tmp_path / "shards").exists()
+    train(cfg, [0, 1], out=tmp_path, progress=False)  # fresh, one worker: the shards are stale
+    assert not (tmp_path / "shards").exists()
+    train(cfg, [0, 1], out=tmp_path, progress=False, resume=True)  # resumes this run, with one worker
