@@ -100,6 +100,36 @@ def test_redistribution_of_a_four_step_episode_by_hand():
     assert np.allclose(b["discount"], [gamma, gamma, gamma, 0.0])
 
 
+def test_redistribution_per_seed_with_a_truncated_and_a_terminated_episode():
+    """Two seeds at once: seed 0's 3-step episode is truncated (its last step still bootstraps), seed 1's
+    2-step episode terminates. Each seed's r' uses its own rewards only, and enters replay when its own
+    episode ends."""
+    gamma = 0.5
+    stager = EpisodeStager(2, 10, 1, 1, gamma, "paper")
+    rewards = {0: [1.0, 2.0, 3.0], 1: [4.0, 5.0]}
+    released = []
+    for t in range(3):
+        live = np.array([True, t < 2])
+        stager.push(
+            live,
+            np.full((2, 1), t),
+            np.zeros(2, np.int64),
+            np.array([rewards[0][t], rewards[1][t] if t < 2 else 0.0]),
+            np.full((2, 1), t + 1),
+            np.array([False, t == 1]),  # seed 0's end at t = 2 is a truncation
+            np.zeros(2, bool),
+        )
+        released.append(stager.release(np.array([t == 2, t == 1])))
+    assert [len(e) for e, _ in released] == [0, 2, 3]
+    (e1, b1), (e0, b0) = released[1], released[2]
+    assert list(e1) == [1, 1] and list(e0) == [0, 0, 0]
+    # r'_t = r_t + Σ γ^k r_{t+k}: seed 1: 4 + 0.5·5, 5; seed 0: 1 + 0.5·2 + 0.25·3, 2 + 0.5·3, 3
+    assert np.allclose(b1["reward"], [6.5, 5.0]) and np.allclose(b0["reward"], [2.75, 3.5, 3.0])
+    assert np.allclose(b1["discount"], [gamma, 0.0])  # termination: no bootstrap
+    assert np.allclose(b0["discount"], [gamma, gamma, gamma])  # truncation: bootstrap from the last s'
+    assert list(b0["next_obs"][:, 0]) == [1, 2, 3]
+
+
 def test_stager_keeps_seeds_apart():
     stager = EpisodeStager(2, 10, 1, 2, 1.0, "off")
     for t in range(3):
