@@ -360,6 +360,15 @@ def _clear_checkpoints(out: Path) -> None:
     shutil.rmtree(out / "shards", ignore_errors=True)
 
 
+def _refuse_other_run(saved: dict, run: dict, out: Path) -> None:
+    """--resume continues only the run it was started as: name the fields of `run` that `saved` differs in."""
+    if saved != run:
+        diff = sorted(k for k in run if saved.get(k) != run[k])
+        if "config" in diff:
+            diff += [k for k in run["config"] if saved.get("config", {}).get(k) != run["config"][k]]
+        raise ConfigError(f"--resume: {out} holds a run with a different setup ({', '.join(diff)})")
+
+
 def _run_record(cfg: Config, seeds, scenario: str, env_id: str, device: str) -> dict:
     """What defines a run: config.json, and what --resume checks a checkpoint against."""
     return {"config": cfg.to_dict(), "seeds": seeds, "scenario": scenario, "env_id": env_id, "device": device}
@@ -466,11 +475,7 @@ def train(
                 f"{ckpt.get('format', 1)}, this version reads {CHECKPOINT_FORMAT}); "
                 "train again without --resume"
             )
-        if ckpt["run"] != run:
-            diff = sorted(k for k in run if ckpt["run"].get(k) != run[k])
-            if "config" in diff:
-                diff += [k for k in run["config"] if ckpt["run"]["config"].get(k) != run["config"][k]]
-            raise ConfigError(f"--resume: {out} holds a run with a different setup ({', '.join(diff)})")
+        _refuse_other_run(ckpt["run"], run, out)
         learner.load_state_dict(ckpt["learner"])
         stager.load_state_dict(ckpt["stager"])
         loop = ckpt["loop"]
@@ -659,12 +664,7 @@ def _train_sharded(seeds, out, workers: int, dims, progress: bool, shard_args: d
         run = _run_record(cfg, seeds, *(shard_args[k] for k in ("scenario", "env_id", "device")))
         saved = out / "config.json"
         if shard_args["resume"] and saved.exists():  # checked here, before config.json is rewritten
-            old, new = json.loads(saved.read_text()), json.loads(json.dumps(run))
-            if old != new:
-                diff = sorted(k for k in new if old.get(k) != new[k])
-                if "config" in diff:
-                    diff += [k for k in new["config"] if old.get("config", {}).get(k) != new["config"][k]]
-                raise ConfigError(f"--resume: {out} holds a run with a different setup ({', '.join(diff)})")
+            _refuse_other_run(json.loads(saved.read_text()), json.loads(json.dumps(run)), out)
         elif not shard_args["resume"]:
             _clear_checkpoints(out)
         out.mkdir(parents=True, exist_ok=True)

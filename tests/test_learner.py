@@ -170,9 +170,8 @@ def test_batched_learning_equals_separate_learners():
     """E seeds in one learner, some sitting steps out, against E lone learners fed the same batches (given,
     so no selection rule is involved: the next test samples)."""
     together, alone = _together_and_alone()
-    masks = MASKS
     g = torch.Generator().manual_seed(0)
-    for mask in masks:
+    for mask in MASKS:
         batch = {
             "obs": torch.randn(5, 4, 3, generator=g),
             "action": torch.randint(0, 2, (5, 4), generator=g),
@@ -190,7 +189,7 @@ def test_batched_learning_equals_separate_learners():
             else:
                 assert loss[e] == 0
     for e, single in enumerate(alone):
-        assert together.grad_steps[e] == single.grad_steps[0] == sum(m[e] for m in masks)
+        assert together.grad_steps[e] == single.grad_steps[0] == sum(m[e] for m in MASKS)
         assert torch.allclose(together.flat[e], single.flat[0], atol=1e-6)
         assert torch.allclose(together.snap_flat[e], single.snap_flat[0], atol=1e-6)
 
