@@ -8,9 +8,11 @@ only the steps after every seed has started learning.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -183,6 +185,22 @@ def gradient_step_rate(
     return E * steps / sorted(times)[2], learner.cache_rows / (E * (3 + 5 * steps))
 
 
+@contextlib.contextmanager
+def _quiet_native_stderr():
+    """Send file descriptor 2 to /dev/null: torch's profiler (kineto) writes "USDT: profiler_start" lines to
+    stderr from C++ on every window, with no setting to turn them off. An error raised inside still reaches
+    the caller, and is printed after stderr is back."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def matmul_profile(name: str, E: int, steps: int, replay_fill: int = 1000) -> dict:
     """Where `Learner.learn`'s time goes, on the CPU, by torch's profiler on the fixed batch of
     `gradient_step_rate`: the seconds per step spent in its batched matmuls (aten::bmm) and in all of its
@@ -195,13 +213,16 @@ def matmul_profile(name: str, E: int, steps: int, replay_fill: int = 1000) -> di
     learner, batch, active = _fixed_batch_learner(name, E, "cpu", replay_fill)
     for _ in range(3):
         learner.learn(active, batch)
-    with profile(activities=[ProfilerActivity.CPU]):  # a process's first profile runs slow: discarded
-        learner.learn(active, batch)
-    windows = []
-    for _ in range(5):
-        with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
-            for _ in range(steps):
-                learner.learn(active, batch)
+    windows, profiles = [], []
+    with _quiet_native_stderr():
+        with profile(activities=[ProfilerActivity.CPU]):  # a process's first profile runs slow: discarded
+            learner.learn(active, batch)
+        for _ in range(5):
+            with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+                for _ in range(steps):
+                    learner.learn(active, batch)
+            profiles.append(prof)
+    for prof in profiles:
         bmm_s = bmm_flops = 0.0
         for ev in prof.key_averages(group_by_input_shape=True):
             if ev.key == "aten::bmm":

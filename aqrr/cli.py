@@ -139,7 +139,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("run", type=Path, help="run directory written by `aqrr train`")
     e.add_argument("--scenario", default=None, help="fixed or random (default: the run's)")
-    e.add_argument("--maps", type=_positive, default=100, help="held-out random maps (default 100)")
+    e.add_argument(
+        "--maps",
+        type=_positive,
+        default=None,
+        help="held-out random maps, for the random scenario only (default 100)",
+    )
     e.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     e.add_argument("--out", type=Path, default=None, help="write the table here (.csv or .parquet)")
 
@@ -215,7 +220,10 @@ def _evaluate(args) -> None:
         if args.out.is_dir():
             raise ConfigError(f"--out {args.out} is a directory; give a file name ending in .csv or .parquet")
         check_out(args.out, "--out", file=True)
-    result = evaluate(args.run, scenario, held_out_map_seeds(args.maps), device=args.device)
+    if scenario == "fixed" and args.maps is not None:
+        raise ConfigError("--maps is for the random scenario; the fixed scenario has one map")
+    maps = held_out_map_seeds(100 if args.maps is None else args.maps)
+    result = evaluate(args.run, scenario, maps, device=args.device)
     t = result.table
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

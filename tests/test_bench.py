@@ -63,7 +63,7 @@ def test_gradient_step_timing_runs_every_preset(name):
     assert math.isfinite(rate) and cache_rows == 0  # 8 steps, no sync yet
 
 
-def test_matmul_profile_counts_every_matmul_of_a_step_by_hand():
+def test_matmul_profile_counts_every_matmul_of_a_step_by_hand(capfd):
     # One step with the target cache: the online net on s and s' (2B rows, ones-extended input), then the
     # written-out backward on the B rows of s (weight gradients of all three layers, input gradients of the
     # top two). No sync falls in the profiled steps, so no cache refresh.
@@ -73,3 +73,5 @@ def test_matmul_profile_counts_every_matmul_of_a_step_by_hand():
     prof = matmul_profile("ddqn", E=E, steps=2)
     assert prof["bmm_flops_per_step"] == E * (2 * B * per_row + backward)
     assert 0 < prof["bmm_s_per_step"] < prof["ops_s_per_step"]
+    # torch's profiler writes "USDT: profiler_start" lines from C++ on every window; the bench hides them.
+    assert "USDT" not in capfd.readouterr().err

@@ -296,9 +296,27 @@ def test_chunking_seeds_changes_no_result():
     assert torch.equal(whole.flat, chunked.flat) and torch.equal(whole.snap_flat, chunked.snap_flat)
 
 
-def test_q_values_shapes():
-    params = init_params([0, 1], (3, 5, 2))
-    assert q_values(params, torch.zeros(2, 7, 3)).shape == (2, 7, 2)
+def test_q_values_is_each_seeds_own_mlp():
+    # Seed e's Q is relu(relu(x W0 + b0) W1 + b1) W2 + b2 with its own weights, row by row, for [E, B, in]
+    # inputs (acting) and for inputs with a further leading dim, which go through matmul instead of baddbmm.
+    sizes = (3, 5, 4, 2)
+    params = init_params([0, 1], sizes)
+    x = torch.randn(2, 7, 3, generator=torch.Generator().manual_seed(0))
+
+    def by_hand(e, rows):
+        h = rows
+        for i in range(3):
+            h = h @ params[2 * i][e] + params[2 * i + 1][e][0]
+            h = torch.relu(h) if i < 2 else h
+        return h
+
+    q = q_values(params, x)
+    assert q.shape == (2, 7, 2)
+    for e in range(2):
+        assert torch.allclose(q[e], by_hand(e, x[e]), atol=1e-6)
+    assert not torch.allclose(q[0], q[1])  # the seeds' own weights, not one net's
+    four_d = q_values([p[:, None] for p in params], x[:, None].expand(2, 3, 7, 3))
+    assert four_d.shape == (2, 3, 7, 2) and torch.allclose(four_d, q[:, None].expand(2, 3, 7, 2), atol=1e-6)
 
 
 def _episodes(result):

@@ -273,6 +273,10 @@ def test_evaluate_cli_on_a_broken_run_or_out_exits_2_in_one_line(tmp_path, capsy
     (tmp_path / "table.csv").mkdir()
     assert main(["evaluate", str(run), "--out", str(tmp_path / "table.csv")]) == 2
     assert "is a directory" in capsys.readouterr().err
+    # --maps has no meaning on the one fixed map: refused, not ignored (the run's scenario is fixed here).
+    assert main(["evaluate", str(run), "--maps", "5"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--maps is for the random scenario" in err and len(err.splitlines()) == 1
 
 
 def test_evaluate_cli_writes_null_for_an_undefined_ratio(tmp_path, capsys):
