@@ -41,12 +41,17 @@ def machine_info() -> dict:
         "python": platform.python_version(),
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
+        # MKL's code branch for torch's CPU matmuls: `import aqrr` sets AVX2 (docs/learner.md).
+        "mkl_cbwr": os.environ.get("MKL_CBWR") or "MKL's default",
     }
 
 
 def machine() -> str:
     m = machine_info()
-    return f"{m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads)"
+    return (
+        f"{m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads, "
+        f"MKL_CBWR={m['mkl_cbwr']})"
+    )
 
 
 def update_flops(

@@ -14,6 +14,9 @@ import math
 
 import torch
 
+MIN_ROWS = 4
+"""`forward` computes at least this many rows: MKL's kernels for fewer round differently (see there)."""
+
 
 def n_params(sizes: tuple[int, ...]) -> int:
     return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
@@ -81,13 +84,16 @@ def forward(flat: torch.Tensor, sizes: tuple[int, ...], x1: torch.Tensor) -> tor
     pass a few seeds at a time so that the activations stay in cache: at E = 100, allocating and streaming
     whole [E·K, B, 64] tensors was most of an update's time.
 
-    One row is computed as two: torch's CPU bmm sends a single row to a matrix-vector kernel, whose rounding
-    differs in the last bit. With that, a row's Q at the study's layer sizes is bitwise the same whichever
-    batch it is computed in (tested), so the learner's target cache holds exactly what the uncached target
-    computes. Tiny products (rows × in × out under a few hundred, toy nets only) take yet another kernel and
-    may differ in the last bit."""
-    if x1.shape[1] == 1:
-        return forward(flat, sizes, x1.expand(-1, 2, -1))[:, :1]
+    Fewer than MIN_ROWS rows are computed as MIN_ROWS (the last row repeated): MKL sends products of one to
+    three rows to other kernels, which round differently in the last bit. With that and MKL's AVX2 branch
+    (set by `import aqrr`), a row's Q at the study's layer sizes is bitwise the same whichever batch it is
+    computed in (tested), so the learner's target cache holds exactly what the uncached target computes.
+    Tiny products (rows × in × out under a few hundred, toy nets only) take yet another path and may differ
+    in the last bit."""
+    if x1.shape[1] < MIN_ROWS:
+        rows = x1.shape[1]
+        pad = x1[:, -1:].expand(-1, MIN_ROWS - rows, -1)
+        return forward(flat, sizes, torch.cat([x1, pad], dim=1))[:, :rows]
     params = unflatten(flat, sizes)
     h = torch.bmm(x1, _first_layer(flat, sizes))
     for i in range(1, len(params) // 2):
@@ -132,7 +138,9 @@ def td_loss_grad(
 
 def _weight_grad(act: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     """actᵀ d [n, in, out] for act [n, B, in] and d [n, B, out]. A narrow d (the output layer's 5 columns)
-    goes as (dᵀ act)ᵀ: torch's CPU bmm runs that shape about 2.5× faster, with the same sums (tested)."""
+    goes as (dᵀ act)ᵀ: torch's CPU bmm runs that shape 2.5–4.5× faster. Its sums equal the plain product's
+    up to rounding (bit for bit on the Intel machine, not in MKL's AVX2 branch); either way a seed's result
+    is the same alone as in a batch (tested)."""
     if d.shape[2] < act.shape[2]:
         return torch.bmm(d.transpose(1, 2), act).transpose(1, 2)
     return torch.bmm(act.transpose(1, 2), d)

@@ -768,10 +768,14 @@ def _readme(
         "(kernel start included); train/eval/recording are measured inside it.",
         "",
         f"Machine: {machine.get('cpu')}, {machine.get('cores')} cores, {machine.get('platform')}, Python "
-        f"{machine.get('python')}, torch {machine.get('torch')}; torch threads in the train stages: "
+        f"{machine.get('python')}, torch {machine.get('torch')} (MKL_CBWR={machine.get('mkl_cbwr')}); "
+        "torch threads in the train stages: "
         f"{_train_parameter(study, 'threads')} (the `threads` parameter; 0 = torch's default), worker "
         f"processes: {_train_parameter(study, 'workers', '1')} (the `workers` parameter; the seeds are "
-        "split over them, which changes no result).",
+        "split over them, which changes no result). The same code and seeds give the same results bit for "
+        "bit on the same kind of CPU; on another kind that is not assured: torch's CPU matmuls (MKL) may "
+        "round differently there, and a training's trajectories then part like another draw "
+        '(docs/study.md, "Another machine").',
         "",
         md_tm,
         "",

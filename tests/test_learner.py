@@ -1,6 +1,9 @@
 """The learner's pieces against closed forms, and batched-over-seeds against separate runs."""
 
 import copy
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -257,12 +260,16 @@ def test_hand_written_backward_matches_autograd():
     assert torch.allclose(fast, q_values(unflatten(flat, sizes), x), atol=1e-6)
 
 
-def test_narrow_weight_gradient_is_the_plain_product_bit_for_bit():
-    """The output layer's weight gradient is computed as (dᵀ act)ᵀ for speed; at the study's shapes (batch
-    128, 64 hidden units, 5 actions) it must equal actᵀ d exactly, or results would depend on the trick."""
+def test_narrow_weight_gradient_is_the_product_and_the_same_for_a_seed_alone():
+    """The output layer's weight gradient is computed as (dᵀ act)ᵀ for speed. At the study's shapes (batch
+    128, 64 hidden units, 5 actions) it is actᵀ d up to rounding (bit for bit on some CPUs, not all), and a
+    seed's gradient is bitwise the same alone as among others, so results never depend on the batch."""
     g = torch.Generator().manual_seed(3)
     act, d = torch.rand(6, 128, 64, generator=g), torch.randn(6, 128, 5, generator=g)
-    assert torch.equal(_weight_grad(act, d), torch.bmm(act.transpose(1, 2), d))
+    narrow = _weight_grad(act, d)
+    assert torch.allclose(narrow, torch.bmm(act.transpose(1, 2), d), rtol=1e-5, atol=1e-5)
+    for e in (0, 5):
+        assert torch.equal(_weight_grad(act[e : e + 1], d[e : e + 1]), narrow[e : e + 1])
     wide = torch.randn(6, 128, 64, generator=g)  # the plain product, as for the hidden layers
     assert torch.equal(_weight_grad(act, wide), torch.bmm(act.transpose(1, 2), wide))
 
@@ -390,9 +397,6 @@ def test_package_exports_the_learner_api():
     assert isinstance(aqrr.Config(), Config)
     # aqrr.evaluate is the module, reachable without importing it by name (a fresh interpreter: here other
     # tests have imported it already)
-    import subprocess
-    import sys
-
     code = "import aqrr; assert callable(aqrr.evaluate.evaluate)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
 
@@ -401,14 +405,26 @@ def test_package_exports_the_learner_api():
 
 
 def test_a_row_gets_the_same_q_alone_as_inside_a_batch():
-    """forward() computes a lone row as two, so a row's Q is bitwise independent of its batch: the property
-    the target cache rests on (torch's CPU bmm rounds a single row differently)."""
+    """forward() computes fewer than four rows as four, and `import aqrr` puts MKL on its AVX2 branch, so a
+    row's Q is bitwise independent of its batch, wherever it sits: the property the target cache and the
+    seeds' independence of their batch-mates rest on (on an AMD EPYC, MKL's default kernels round the
+    output layer's rows by their place in the call, and one to three rows differently)."""
     sizes = (10, 64, 64, 5)
     flat = flatten(init_params(range(6), sizes))
     x = with_ones(torch.rand(6, 300, 10, generator=torch.Generator().manual_seed(0)))
     whole = forward(flat, sizes, x)
-    for rows in (slice(0, 1), slice(7, 9), slice(10, 138), slice(299, 300)):
+    for rows in (slice(0, 1), slice(7, 9), slice(3, 6), slice(10, 138), slice(1, 257), slice(299, 300)):
         assert torch.equal(forward(flat, sizes, x[:, rows]), whole[:, rows])
+
+
+@pytest.mark.parametrize("preset_value", [None, "AUTO"])
+def test_import_aqrr_puts_mkl_on_its_avx2_branch_unless_told_otherwise(preset_value):
+    env = {k: v for k, v in os.environ.items() if k != "MKL_CBWR"}
+    if preset_value is not None:
+        env["MKL_CBWR"] = preset_value
+    code = "import os, aqrr; print(os.environ['MKL_CBWR'])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert out.stdout.strip() == (preset_value or "AVX2")
 
 
 def _cache_holds_every_snapshot_q(learner):
