@@ -10,9 +10,9 @@ import os as _os
 
 # torch's CPU matmuls go through MKL, whose default kernels on some CPUs (an AMD EPYC, for one) round a row
 # differently by its place in the call: a seed's results would then depend on its batch-mates, and the
-# target cache would not hold what the per-batch target computes. MKL's reproducible AVX2 branch rounds every
-# row alike (docs/learner.md, "Matmul rounding"). MKL reads this at its first matmul, so it must be set before
-# one runs; a value the user set is kept.
+# target cache would not hold what the per-batch target computes. In MKL's reproducible AVX2 branch a row
+# rounds alike wherever it sits, at the study's layer shapes (tested; docs/learner.md, "Matmul rounding"). MKL
+# reads this at its first matmul, so it must be set before one runs; a value the user set is kept.
 _os.environ.setdefault("MKL_CBWR", "AVX2")
 
 from aqrr.env import register_envs as _register_envs  # noqa: E402
