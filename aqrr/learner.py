@@ -171,7 +171,8 @@ class Learner:
         seeds_t = torch.from_numpy(seeds).to(self.device)
         slots_t = torch.from_numpy(slot[pos]).to(self.device)
         x = ring.data["next_obs"][seeds_t[:, None], slots_t]
-        ring.data["next_q"][seeds_t[:, None], slots_t] = self.snapshot_q(x, seeds_t).transpose(1, 2)
+        rows = None if len(seeds) == len(self.seeds) else seeds_t  # all seeds: no copy of their snapshots
+        ring.data["next_q"][seeds_t[:, None], slots_t] = self.snapshot_q(x, rows).transpose(1, 2)
         self.cache_rows += self.cfg.avg_k * len(e)
 
     def _refresh_cache(self, e: torch.Tensor, k: torch.Tensor, block: int = 2048) -> None:

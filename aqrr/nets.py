@@ -17,6 +17,14 @@ import torch
 MIN_ROWS = 4
 """`forward` computes at least this many rows: MKL's kernels for fewer round differently (see there)."""
 
+MIN_OUT = 16
+"""The output layer is computed at least this wide (zero columns added, then dropped): torch's CPU bmm runs
+[256, 64] @ [64, 5] about three times slower than [256, 64] @ [64, 16] (1.09 ms against 0.38 ms at E = 50
+on the AMD machine), though it does a third of the work."""
+
+ONE_NET_MIN_ROWS = 16
+"""The output layer of a single net computes at least this many rows (see `_output_layer`)."""
+
 
 def n_params(sizes: tuple[int, ...]) -> int:
     return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
@@ -70,6 +78,19 @@ def with_ones(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([x, x.new_ones(*x.shape[:-1], 1)], dim=-1)
 
 
+def _output_layer(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """h @ w + b [n, rows, A] for the output layer's weight w [n, in, A] and bias b [n, 1, A], computed
+    MIN_OUT columns wide (zero columns, then dropped). A product of one net and fewer than ONE_NET_MIN_ROWS
+    rows is computed with that many (the last row repeated): with more than one thread, MKL splits such a
+    product of 16 columns in a way that rounds differently (seen on the AMD machine)."""
+    n, rows, A = h.shape[0], h.shape[1], w.shape[2]
+    if A < MIN_OUT:
+        w, b = torch.nn.functional.pad(w, (0, MIN_OUT - A)), torch.nn.functional.pad(b, (0, MIN_OUT - A))
+    if n == 1 and rows < ONE_NET_MIN_ROWS:
+        h = torch.cat([h, h[:, -1:].expand(-1, ONE_NET_MIN_ROWS - rows, -1)], dim=1)
+    return torch.bmm(h, w).add_(b)[:, :rows, :A]
+
+
 def _first_layer(flat: torch.Tensor, sizes: tuple[int, ...]) -> torch.Tensor:
     """W0 and b0 as one [n, in + 1, out] view: flat stores b0 right after W0, i.e. as W0's extra last row, so
     a ones-extended input applies the first layer and its bias in one matmul."""
@@ -89,16 +110,18 @@ def forward(flat: torch.Tensor, sizes: tuple[int, ...], x1: torch.Tensor) -> tor
     (set by `import aqrr`), a row's Q at the study's layer sizes is bitwise the same whichever batch it is
     computed in (tested), so the learner's target cache holds exactly what the uncached target computes.
     Tiny products (rows × in × out under a few hundred, toy nets only) take yet another path and may differ
-    in the last bit."""
+    in the last bit. The output layer is computed MIN_OUT wide (see there); the result is a view of its
+    first A columns."""
     if x1.shape[1] < MIN_ROWS:
         rows = x1.shape[1]
         pad = x1[:, -1:].expand(-1, MIN_ROWS - rows, -1)
         return forward(flat, sizes, torch.cat([x1, pad], dim=1))[:, :rows]
     params = unflatten(flat, sizes)
+    n_layers = len(params) // 2
     h = torch.bmm(x1, _first_layer(flat, sizes))
-    for i in range(1, len(params) // 2):
+    for i in range(1, n_layers - 1):
         h = torch.bmm(h.relu_(), params[2 * i]).add_(params[2 * i + 1])
-    return h
+    return _output_layer(h.relu_(), params[-2], params[-1])
 
 
 def td_loss_grad(
@@ -120,7 +143,9 @@ def td_loss_grad(
     h = torch.bmm(x1, _first_layer(flat, sizes))
     for i in range(1, n_layers):
         acts.append(h.relu_()[:, :B])
-        h = torch.bmm(h, params[2 * i]).add_(params[2 * i + 1])
+        if i < n_layers - 1:
+            h = torch.bmm(h, params[2 * i]).add_(params[2 * i + 1])
+    h = _output_layer(h, params[-2], params[-1])  # as in `forward`
     y = target(h[:, B:]) if callable(target) else target
     index = action[..., None]
     err = h[:, :B].gather(2, index)[..., 0] - y

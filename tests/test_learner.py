@@ -404,17 +404,28 @@ def test_package_exports_the_learner_api():
 # --- the target cache --------------------------------------------------------------------------------
 
 
-def test_a_row_gets_the_same_q_alone_as_inside_a_batch():
-    """forward() computes fewer than four rows as four, and `import aqrr` puts MKL on its AVX2 branch, so a
-    row's Q is bitwise independent of its batch, wherever it sits: the property the target cache and the
-    seeds' independence of their batch-mates rest on (on an AMD EPYC, MKL's default kernels round the
-    output layer's rows by their place in the call, and one to three rows differently)."""
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_row_gets_the_same_q_alone_as_inside_a_batch(threads):
+    """forward() computes fewer than four rows as four (one net's output layer: fewer than 16 as 16), and
+    `import aqrr` puts MKL on its AVX2 branch, so a row's Q is bitwise independent of its batch, wherever
+    it sits and however many nets share the call: the property the target cache and the seeds'
+    independence of their batch-mates rest on (on an AMD EPYC, MKL's default kernels round the output
+    layer's rows by their place in the call, and one to three rows differently; with two threads, one
+    net's 16-column output layer on fewer than 16 rows differently again)."""
     sizes = (10, 64, 64, 5)
     flat = flatten(init_params(range(6), sizes))
     x = with_ones(torch.rand(6, 300, 10, generator=torch.Generator().manual_seed(0)))
-    whole = forward(flat, sizes, x)
-    for rows in (slice(0, 1), slice(7, 9), slice(3, 6), slice(10, 138), slice(1, 257), slice(299, 300)):
-        assert torch.equal(forward(flat, sizes, x[:, rows]), whole[:, rows])
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        whole = forward(flat, sizes, x)
+        torch.set_num_threads(threads)
+        for rows in (slice(0, 1), slice(7, 9), slice(3, 6), slice(2, 10), slice(10, 138), slice(1, 257)):
+            assert torch.equal(forward(flat, sizes, x[:, rows]), whole[:, rows])
+            for nets in (slice(0, 1), slice(4, 6)):
+                assert torch.equal(forward(flat[nets], sizes, x[nets, rows]), whole[nets, rows])
+    finally:
+        torch.set_num_threads(before)
 
 
 @pytest.mark.parametrize("preset_value", [None, "AUTO"])
