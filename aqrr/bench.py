@@ -210,9 +210,9 @@ def matmul_profile(name: str, E: int, steps: int, replay_fill: int = 1000) -> di
     """Where `Learner.learn`'s time goes, on the CPU, by torch's profiler on the fixed batch of
     `gradient_step_rate`: the seconds per step spent in its batched matmuls (aten::bmm) and in all of its
     ops, each the median of five windows of `steps` steps, and the FLOPs per step of those matmuls as their
-    shapes say (2·n·m·k·p each; the first layer's ones column included, since bmm computes it). The
-    profiler adds a little to every op, so the matmuls' share of the step is a slight underestimate; their
-    rate is what they ran at inside the step, caches and all."""
+    shapes say (2·n·m·k·p each; the first layer's ones column and the output layer's zero columns included,
+    since bmm computes them). The profiler adds a little to every op, so the matmuls' share of the step is
+    a slight underestimate; their rate is what they ran at inside the step, caches and all."""
     from torch.profiler import ProfilerActivity, profile
 
     learner, batch, active = _fixed_batch_learner(name, E, "cpu", replay_fill)
