@@ -14,6 +14,7 @@ import math
 import os
 import pickle
 import shutil
+import threading
 import time
 import traceback
 from dataclasses import dataclass
@@ -637,6 +638,9 @@ def _check_resume_layout(out: Path, workers: int) -> None:
 
 def _shard_main(k: int, queue, threads: int, args: dict) -> None:
     torch.set_num_threads(threads)
+    # tqdm otherwise makes a multiprocessing lock (a named semaphore) even for a disabled bar; a worker that
+    # is terminated, when another one fails, would leave it behind, and Python warns of it at exit.
+    tqdm.set_lock(threading.RLock())
     try:
         result = train(**args, progress=False, _on_episodes=lambda n: queue.put(("episodes", k, n)))
         # As bytes: a queue would pass tensors as shared-memory handles, which die with this process.

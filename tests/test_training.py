@@ -2,6 +2,8 @@
 
 import collections
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pandas as pd
@@ -240,6 +242,24 @@ def test_a_failing_worker_fails_the_run_with_its_error(tmp_path):
         train(cfg, [0, 1], scenario="fixed", out=tmp_path, progress=False, workers=2)
     with pytest.raises(ConfigError, match="workers"):
         train(cfg, [0, 1], progress=False, workers=0)
+
+
+def test_a_failing_worker_leaves_no_leaked_semaphore_behind():
+    """When one worker diverges the other is terminated; Python's resource tracker used to warn at exit of
+    the semaphore tqdm had made in it."""
+    code = (
+        "from aqrr.config import preset\n"
+        "from aqrr.learner import TrainingDiverged, train\n"
+        "cfg = preset('ddqn').replace(lr=1e12, episodes=50, learning_starts=32, batch_size=32,"
+        " max_episode_steps=100)\n"
+        "try:\n"
+        "    train(cfg, [0, 1, 2, 3], 'fixed', progress=False, workers=2)\n"
+        "except TrainingDiverged:\n"
+        "    print('diverged')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.stdout.strip() == "diverged", out.stderr
+    assert "leaked" not in out.stderr and "resource_tracker" not in out.stderr, out.stderr
 
 
 def test_cli_parses_a_field_by_its_declared_type():
