@@ -693,26 +693,27 @@ def _train_sharded(seeds, out, workers: int, dims, progress: bool, shard_args: d
             try:
                 kind, k, payload = queue.get(timeout=1.0)
             except queue_module.Empty:
-                dead = [
-                    k for k, p in enumerate(procs) if not p.is_alive() and k not in results and p.exitcode
-                ]
-                if dead and queue.empty():
-                    raise RuntimeError(
-                        f"training worker(s) {dead} died (exit code {procs[dead[0]].exitcode})"
-                    ) from None
-                continue
+                kind = None
             if kind == "episodes":
                 bar.update(payload)
             elif kind == "done":
                 results[k] = pickle.loads(payload)
-            else:
+            elif kind == "error":
                 errors.append(payload)
                 if not isinstance(payload[0], StoppedEarly):
                     break  # a real failure: stop the other workers (their checkpoints stay as written)
+            # Checked after every message, not only when none came for a second: the other workers' progress
+            # messages would otherwise keep a dead worker from ever being noticed.
+            dead = [k for k, p in enumerate(procs) if p.exitcode not in (None, 0) and k not in results]
+            if dead and queue.empty():
+                raise RuntimeError(f"training worker(s) {dead} died (exit code {procs[dead[0]].exitcode})")
     finally:
         bar.close()
+        # Unless every worker has reported (done, or stopped early as asked), the others are stopped: after a
+        # failure, a dead worker, or an interrupt, waiting for them would mean waiting for their whole run.
+        reported = len(results) + len(errors) == workers
         for p in procs:
-            if p.is_alive() and errors and not isinstance(errors[0][0], StoppedEarly):
+            if p.is_alive() and not reported:
                 p.terminate()
             p.join()
     if errors:

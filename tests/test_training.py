@@ -2,8 +2,10 @@
 
 import collections
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -260,6 +262,26 @@ def test_a_failing_worker_leaves_no_leaked_semaphore_behind():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.stdout.strip() == "diverged", out.stderr
     assert "leaked" not in out.stderr and "resource_tracker" not in out.stderr, out.stderr
+
+
+def test_a_dead_worker_fails_the_run_at_once():
+    """Worker 0 dies partway (its env calls os._exit); worker 1 would train for hours. The run must fail,
+    naming the dead worker, without waiting for worker 1 (the subprocess's timeout guards against a hang):
+    the other worker's progress messages used to keep the parent from ever checking, and it was not
+    stopped."""
+    code = (
+        "from aqrr.config import preset\n"
+        "from aqrr.learner import train\n"
+        "try:\n"
+        "    train(preset('ddqn').replace(episodes=100_000), [0, 1],"
+        " env_id='crashing_env:CrashingCartPole-v0', progress=False, workers=2)\n"
+        "except RuntimeError as e:\n"
+        "    print(e)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert out.stdout.strip() == "training worker(s) [0] died (exit code 3)", out.stderr
+    assert "leaked" not in out.stderr, out.stderr
 
 
 def test_cli_parses_a_field_by_its_declared_type():
