@@ -78,6 +78,13 @@ def with_ones(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([x, x.new_ones(*x.shape[:-1], 1)], dim=-1)
 
 
+def _at_least_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
+    """x [n, r, d] with its last row repeated up to `rows` rows (x itself if it has that many)."""
+    if x.shape[1] >= rows:
+        return x
+    return torch.cat([x, x[:, -1:].expand(-1, rows - x.shape[1], -1)], dim=1)
+
+
 def _output_layer(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """h @ w + b [n, rows, A] for the output layer's weight w [n, in, A] and bias b [n, 1, A], computed
     MIN_OUT columns wide (zero columns, then dropped). A product of one net and fewer than ONE_NET_MIN_ROWS
@@ -86,8 +93,8 @@ def _output_layer(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Te
     n, rows, A = h.shape[0], h.shape[1], w.shape[2]
     if A < MIN_OUT:
         w, b = torch.nn.functional.pad(w, (0, MIN_OUT - A)), torch.nn.functional.pad(b, (0, MIN_OUT - A))
-    if n == 1 and rows < ONE_NET_MIN_ROWS:
-        h = torch.cat([h, h[:, -1:].expand(-1, ONE_NET_MIN_ROWS - rows, -1)], dim=1)
+    if n == 1:
+        h = _at_least_rows(h, ONE_NET_MIN_ROWS)
     return torch.bmm(h, w).add_(b)[:, :rows, :A]
 
 
@@ -113,9 +120,7 @@ def forward(flat: torch.Tensor, sizes: tuple[int, ...], x1: torch.Tensor) -> tor
     in the last bit. The output layer is computed MIN_OUT wide (see there); the result is a view of its
     first A columns."""
     if x1.shape[1] < MIN_ROWS:
-        rows = x1.shape[1]
-        pad = x1[:, -1:].expand(-1, MIN_ROWS - rows, -1)
-        return forward(flat, sizes, torch.cat([x1, pad], dim=1))[:, :rows]
+        return forward(flat, sizes, _at_least_rows(x1, MIN_ROWS))[:, : x1.shape[1]]
     params = unflatten(flat, sizes)
     n_layers = len(params) // 2
     h = torch.bmm(x1, _first_layer(flat, sizes))
