@@ -56,7 +56,8 @@ CHUNK_NETS = 128
 
 # What a checkpoint holds changes with the code; --resume refuses another format with a clear line instead of
 # failing somewhere inside. 2: replay's states field (s and s' side by side) and Adam's own moment tensors.
-CHECKPOINT_FORMAT = 2
+# 3: replay as one packed record per transition.
+CHECKPOINT_FORMAT = 3
 
 
 class TrainingDiverged(RuntimeError):

@@ -10,6 +10,7 @@ computed.
 from __future__ import annotations
 
 import math
+import mmap
 
 import numpy as np
 import torch
@@ -17,8 +18,7 @@ from scipy.signal import lfilter
 
 from aqrr.nets import with_ones
 
-FIELDS = ("obs", "action", "reward", "next_obs", "discount", "obstacle")
-# Fields that are views into Ring.states (s and s' side by side, ones-extended), not stores of their own.
+# Fields of a batch that are views into its "states" (s and s' side by side, ones-extended).
 STATE_VIEWS = ("obs", "next_obs")
 
 
@@ -131,29 +131,34 @@ def _state_views(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 class Ring:
-    """Per-seed FIFO ring buffers [E, capacity, ...] on the learner's device.
+    """Per-seed FIFO ring buffers on the learner's device: one packed float32 row per transition.
 
-    With `next_q_shape` (K, A) a ring also holds the field "next_q" [E, capacity, K, A]: the Q-values of each
-    stored next_obs under the learner's K target snapshots, which the learner writes (see
-    Learner.store and Learner._sync); `add` leaves it alone."""
+    `record` [E, capacity, F] holds, per transition, the reward, the action, the discount, s and s' side by
+    side each with a constant 1 appended (the input `nets.forward` takes), and with `next_q_shape` (K, A) the
+    target cache: the Q-values of s' under the learner's K target snapshots, which the learner writes (see
+    Learner.store and Learner._sync; `add` leaves them alone). `data` and `states` are views of its columns.
+
+    Why one row: a batch reads random transitions, and each random read costs its own cache misses. Field by
+    field a transition took some seven; as one 200-byte row (`aqrr`) about four, and a batch's gather took
+    about half the time (docs/learner.md)."""
 
     def __init__(self, n_envs: int, capacity: int, obs_dim: int, device="cpu", next_q_shape=None):
-        E, C = n_envs, capacity
+        E, C, D1 = n_envs, capacity, obs_dim + 1
         self.capacity = C
-        # s and s' side by side, each with a constant 1 appended (the input `nets.forward` takes): a batch's
-        # states come out of one gather as the [E', 2B, obs_dim + 1] input of the learner's one pass.
-        self.states = torch.zeros(E, C, 2, obs_dim + 1, device=device)
+        self.q_cols = math.prod(next_q_shape) if next_q_shape is not None else 0
+        self.width = _STATES + 2 * D1 + self.q_cols
+        self.record = _zeros((E, C, self.width), device)
+        self.states = self.record[..., _STATES : _STATES + 2 * D1].view(E, C, 2, D1)  # [E, C, (s, s'), D1]
         self.states[..., obs_dim] = 1.0
         self.data = {
-            "obs": self.states[:, :, 0, :obs_dim],  # views into `states`
-            "action": torch.zeros(E, C, dtype=torch.int64, device=device),
-            "reward": torch.zeros(E, C, device=device),
+            "obs": self.states[:, :, 0, :obs_dim],
+            "action": self.record[..., _ACTION],  # as float32: exact for any action index below 2^24
+            "reward": self.record[..., _REWARD],
             "next_obs": self.states[:, :, 1, :obs_dim],
-            "discount": torch.zeros(E, C, device=device),
-            "obstacle": torch.zeros(E, C, dtype=torch.bool, device=device),
+            "discount": self.record[..., _DISCOUNT],
         }
         if next_q_shape is not None:
-            self.data["next_q"] = torch.zeros(E, C, *next_q_shape, device=device)
+            self.data["next_q"] = self.record[..., self.width - self.q_cols :].view(E, C, *next_q_shape)
         self.ptr = np.zeros(E, np.int64)
         self.size = np.zeros(E, np.int64)
 
@@ -168,11 +173,17 @@ class Ring:
         keep = rank >= counts[e_idx] - self.capacity
         e, rank = e_idx[keep], rank[keep]
         slot = (self.ptr[e] + rank) % self.capacity
-        device = self.data["obs"].device
+        n, D = len(e), self.states.shape[-1] - 1
+        rows = np.empty((n, self.width - self.q_cols), np.float32)  # everything but the target cache
+        rows[:, _REWARD] = batch["reward"][keep]
+        rows[:, _ACTION] = batch["action"][keep]
+        rows[:, _DISCOUNT] = batch["discount"][keep]
+        rows[:, _STATES : _STATES + D] = batch["obs"][keep]
+        rows[:, _STATES + D + 1 : _STATES + 2 * D + 1] = batch["next_obs"][keep]
+        rows[:, [_STATES + D, _STATES + 2 * D + 1]] = 1.0
+        device = self.record.device
         ti = (torch.from_numpy(e).to(device), torch.from_numpy(slot).to(device))
-        for name in FIELDS:
-            store = self.data[name]
-            store[ti] = torch.from_numpy(np.ascontiguousarray(batch[name][keep])).to(device, store.dtype)
+        self.record[..., : rows.shape[1]][ti] = torch.from_numpy(rows).to(device)
         self.ptr = (self.ptr + counts) % self.capacity
         self.size = np.minimum(self.size + counts, self.capacity)
         return e, slot
@@ -180,37 +191,58 @@ class Ring:
     def uniform(self, u: torch.Tensor, rows=None) -> torch.Tensor:
         """[E', n] slots drawn uniformly with replacement from the stored transitions of each seed in `rows`
         (a long tensor of seed indices; None = all seeds), from uniforms u [E', n] in [0, 1)."""
-        size = torch.from_numpy(np.maximum(self.size, 1)).to(self.data["obs"].device)
+        size = torch.from_numpy(np.maximum(self.size, 1)).to(self.record.device)
         size = size if rows is None else size[rows]
         return (u * size[:, None]).long().clamp_max(size[:, None] - 1)
 
     def gather(self, slots: torch.Tensor, rows=None) -> dict[str, torch.Tensor]:
-        """The transitions at `slots` [E', B] of the seeds in `rows`: every field [E', B, ...] but "obstacle"
-        (used only to route a transition into an ECMS pool), and "states" [E', 2B, obs_dim + 1], the B obs
-        then the B next_obs, ones-extended ("obs" and "next_obs" are views into it)."""
+        """The transitions at `slots` [E', B] of the seeds in `rows`: action, reward and discount [E', B],
+        "next_q" [E', B, K, A] with the target cache, and "states" [E', 2B, obs_dim + 1], the B obs then the
+        B next_obs, ones-extended ("obs" and "next_obs" are views into it)."""
         E, B = slots.shape
         seeds = torch.arange(E, device=slots.device) if rows is None else rows
-        # One flat index into [E·C, ...] per field: index_select is much cheaper than 2-D advanced indexing.
+        # One flat index into [E·C, width]: index_select is much cheaper than 2-D advanced indexing.
         flat = (seeds[:, None] * self.capacity + slots).view(-1)
-        out = {
-            name: store.view(-1, *store.shape[2:]).index_select(0, flat).view(E, B, *store.shape[2:])
-            for name, store in self.data.items()
-            if name not in (*STATE_VIEWS, "obstacle")
-        }
-        pair = (2 * flat.view(E, 1, B) + torch.tensor([0, 1], device=flat.device).view(1, 2, 1)).view(-1)
+        got = self.record.view(-1, self.width).index_select(0, flat).view(E, B, self.width)
         D1 = self.states.shape[-1]
-        out["states"] = self.states.view(-1, D1).index_select(0, pair).view(E, 2 * B, D1)
+        pair = got[..., _STATES : _STATES + 2 * D1]
+        out = {
+            "action": got[..., _ACTION].long(),
+            "reward": got[..., _REWARD],
+            "discount": got[..., _DISCOUNT],
+            "states": torch.cat([pair[..., :D1], pair[..., D1:]], dim=1),
+        }
+        if self.q_cols:
+            out["next_q"] = got[..., self.width - self.q_cols :].view(E, B, *self.data["next_q"].shape[2:])
         return _state_views(out)
 
     def state_dict(self) -> dict:
-        data = {k: v for k, v in self.data.items() if k not in STATE_VIEWS}
-        return {"data": data, "states": self.states, "ptr": self.ptr, "size": self.size}
+        return {"record": self.record, "ptr": self.ptr, "size": self.size}
 
     def load_state_dict(self, state: dict) -> None:
-        for k, v in state["data"].items():
-            self.data[k].copy_(v)
-        self.states.copy_(state["states"])
+        self.record.copy_(state["record"])
         self.ptr, self.size = state["ptr"].copy(), state["size"].copy()
+
+
+# Ring.record's columns: reward, action, discount, then s and s' (ones-extended), then the target cache.
+_REWARD, _ACTION, _DISCOUNT, _STATES = 0, 1, 2, 3
+
+
+def _zeros(shape: tuple[int, ...], device) -> torch.Tensor:
+    """torch.zeros(shape) (float32), on a CPU in memory that Linux is asked to back with transparent huge
+    pages (madvise), which matter here: a batch reads rows at random from up to hundreds of MB, and with
+    4 KB pages most of those reads also miss the TLB. Where huge pages are off or unknown, plain pages."""
+    if torch.device(device).type != "cpu" or not hasattr(mmap, "MADV_HUGEPAGE"):
+        return torch.zeros(shape, device=device)
+    n = math.prod(shape)
+    # Private and anonymous: zero-filled, and never shared with another process (a shared mapping would
+    # also be shmem, which the huge-page advice does not cover).
+    buf = mmap.mmap(-1, max(4 * n, 1), flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    try:
+        buf.madvise(mmap.MADV_HUGEPAGE)
+    except OSError:
+        pass
+    return torch.frombuffer(buf, dtype=torch.float32, count=n).view(shape)  # keeps buf alive
 
 
 def round_half_up(x: float) -> int:
