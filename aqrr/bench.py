@@ -12,6 +12,7 @@ import contextlib
 import json
 import os
 import platform
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -119,10 +120,13 @@ def learner_rate(
     learning_starts: int | None = None,
     settle: int = 200,
     workers: int = 1,
-) -> tuple[float, float]:
-    """(agent-updates/s, target-cache net-rows per update) of `train` for preset `name` with E seeds, over
-    `steps` lockstep steps after warm-up: two runs from the same start, one `steps` longer; their difference
-    is timed (runs are deterministic), so start-up and warm-up cancel."""
+    repeats: int = 1,
+) -> tuple[float, float, list[float]]:
+    """(agent-updates/s, target-cache net-rows per update, every repeat's agent-updates/s) of `train` for
+    preset `name` with E seeds, over `steps` lockstep steps after warm-up: two runs from the same start, one
+    `steps` longer; their difference is timed (runs are deterministic), so start-up and warm-up cancel. With
+    repeats > 1 the pair is timed that many times and the rate is the median (a shared host slows some
+    timings, never speeds one up; one pair alone read up to ±10% apart on this machine)."""
     from aqrr.learner import train
 
     cfg = preset(name)
@@ -136,15 +140,20 @@ def learner_rate(
     # difference (by about 40% for a fresh process at E = 50). With workers it starts the worker server;
     # both timed runs then start fresh workers, whose start-up costs cancel.
     train(cfg, seeds, "fixed", device=device, progress=False, max_steps=20, workers=workers)
-    t = time.perf_counter()
-    r_warm = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm, workers=workers)
-    t_warm = time.perf_counter() - t
-    t = time.perf_counter()
-    r_all = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm + steps, workers=workers)
-    t_all = time.perf_counter() - t
-    updates = r_all.metrics["gradient_steps"] - r_warm.metrics["gradient_steps"]
+    rates = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        r_warm = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm, workers=workers)
+        t_warm = time.perf_counter() - t
+        t = time.perf_counter()
+        r_all = train(
+            cfg, seeds, "fixed", device=device, progress=False, max_steps=warm + steps, workers=workers
+        )
+        t_all = time.perf_counter() - t
+        updates = r_all.metrics["gradient_steps"] - r_warm.metrics["gradient_steps"]
+        rates.append(updates / max(t_all - t_warm, 1e-9))
     cache_rows = r_all.metrics["target_cache_rows"] - r_warm.metrics["target_cache_rows"]
-    return updates / max(t_all - t_warm, 1e-9), cache_rows / max(updates, 1)
+    return statistics.median(rates), cache_rows / max(updates, 1), rates
 
 
 def _fixed_batch_learner(name: str, E: int, device: str, replay_fill: int):
@@ -292,7 +301,7 @@ def run_bench(
         for E in seeds:
             for w in sorted({min(w, E) for w in counts}):
                 n = steps.get(E, 200 if quick else 1000)
-                rate, cache_rows = learner_rate(
+                rate, cache_rows, rates = learner_rate(
                     name,
                     E,
                     n,
@@ -300,6 +309,7 @@ def run_bench(
                     learning_starts=150 if quick else None,
                     settle=50 if quick else 200,
                     workers=w,
+                    repeats=3 if E in (1, 100) and not quick else 1,  # the targets' rows: medians of three
                 )
                 results.append(
                     {
@@ -307,6 +317,7 @@ def run_bench(
                         "seeds": E,
                         "workers": w,
                         "agent_updates_per_s": rate,
+                        "agent_updates_per_s_all": rates,
                         "target_cache_rows_per_update": cache_rows,
                     }
                 )

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from aqrr.bench import gradient_step_rate, matmul_profile, update_flops
+from aqrr.bench import gradient_step_rate, learner_rate, matmul_profile, update_flops
 from aqrr.config import PRESETS, preset
 
 
@@ -77,3 +77,9 @@ def test_matmul_profile_counts_every_matmul_of_a_step_by_hand(capfd):
     assert 0 < prof["bmm_s_per_step"] < prof["ops_s_per_step"]
     # torch's profiler writes "USDT: profiler_start" lines from C++ on every window; the bench hides them.
     assert "USDT" not in capfd.readouterr().err
+
+
+def test_learner_rate_is_the_median_of_its_repeats():
+    rate, _, rates = learner_rate("aqrr", 2, 30, learning_starts=40, settle=10, repeats=3)
+    assert len(rates) == 3 and all(r > 0 for r in rates)
+    assert rate == sorted(rates)[1]
