@@ -138,9 +138,9 @@ class Ring:
     target cache: the Q-values of s' under the learner's K target snapshots, which the learner writes (see
     Learner.store and Learner._sync; `add` leaves them alone). `data` and `states` are views of its columns.
 
-    Why one row: a batch reads random transitions, and each random read costs its own cache misses. Field by
-    field a transition took some seven; as one 200-byte row (`aqrr`) about four, and a batch's gather took
-    about half the time (docs/learner.md)."""
+    Why one row: a batch reads transitions at random, and each random read costs its own cache misses; one
+    200-byte row (`aqrr`) has fewer of them than its fields stored apart. A batch's gather from a full buffer
+    took about half the time (0.50 against 0.99 ms at E = 50; docs/learner.md)."""
 
     def __init__(self, n_envs: int, capacity: int, obs_dim: int, device="cpu", next_q_shape=None):
         E, C, D1 = n_envs, capacity, obs_dim + 1
@@ -230,8 +230,9 @@ _REWARD, _ACTION, _DISCOUNT, _STATES = 0, 1, 2, 3
 
 def _zeros(shape: tuple[int, ...], device) -> torch.Tensor:
     """torch.zeros(shape) (float32), on a CPU in memory that Linux is asked to back with transparent huge
-    pages (madvise), which matter here: a batch reads rows at random from up to hundreds of MB, and with
-    4 KB pages most of those reads also miss the TLB. Where huge pages are off or unknown, plain pages."""
+    pages (madvise): a batch reads rows at random from up to hundreds of MB, and with 4 KB pages those reads
+    miss the TLB too (a batch's gather from a full buffer at E = 100 took 0.84 ms with huge pages, 1.45
+    without; docs/learner.md). Where huge pages are off or unknown, plain pages."""
     if torch.device(device).type != "cpu" or not hasattr(mmap, "MADV_HUGEPAGE"):
         return torch.zeros(shape, device=device)
     n = math.prod(shape)

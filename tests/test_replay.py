@@ -174,6 +174,43 @@ def test_ring_wraps_around_fifo():
     assert ring.data["reward"][1, 0] == 100
 
 
+def test_ring_memory_is_zeroed_and_outlives_its_mapping():
+    import gc
+
+    from aqrr.replay import _zeros
+
+    t = _zeros((3, 4, 5), "cpu")
+    gc.collect()  # the mapping has no other reference: the tensor must keep it alive
+    assert t.shape == (3, 4, 5) and t.dtype == torch.float32 and not t.any()
+    t[1] = 2.0
+    assert float(t.sum()) == 40.0
+
+
+def test_ring_gather_returns_what_add_stored_and_leaves_the_cache_columns():
+    ring = Ring(2, capacity=4, obs_dim=2, next_q_shape=(2, 3))
+    ring.data["next_q"][1, 2] = 7.0  # as the learner's target cache would write it
+    batch = {
+        "obs": np.array([[1, 2], [3, 4]], np.float32),
+        "action": np.array([4, 3]),
+        "reward": np.array([0.5, -1.0], np.float32),
+        "next_obs": np.array([[5, 6], [7, 8]], np.float32),
+        "discount": np.array([0.6, 0.0], np.float32),
+        "obstacle": np.zeros(2, bool),
+    }
+    ring.add(np.array([1, 1]), batch)
+    ring.add(np.array([1]), {k: v[:1] for k, v in batch.items()})  # slot 2 now: its cached Q stays
+    got = ring.gather(torch.tensor([[0, 0], [1, 2]]))
+    assert got["action"].dtype == torch.int64 and got["action"][1].tolist() == [3, 4]
+    assert torch.equal(got["reward"][1], torch.tensor([-1.0, 0.5]))
+    assert torch.equal(got["discount"][1], torch.tensor([0.0, 0.6]))
+    # the obs rows, then the next_obs rows, ones-extended
+    assert got["states"][1].tolist() == [[3, 4, 1], [1, 2, 1], [7, 8, 1], [5, 6, 1]]
+    assert torch.equal(got["obs"], got["states"][:, :2, :2])
+    assert torch.equal(got["next_obs"], got["states"][:, 2:, :2])
+    assert (got["next_q"][1, 1] == 7.0).all() and (got["next_q"][1, 0] == 0.0).all()
+    assert got["states"][0].tolist() == [[0, 0, 1]] * 4  # seed 0 stored nothing: zeros, with the ones
+
+
 def test_uniform_samples_only_stored_slots():
     ring = Ring(3, capacity=100, obs_dim=1)
     ring.size[:] = [1, 7, 100]
