@@ -217,10 +217,10 @@ def _quiet_native_stderr():
 
 def matmul_profile(name: str, E: int, steps: int, replay_fill: int = 1000) -> dict:
     """Where `Learner.learn`'s time goes, on the CPU, by torch's profiler on the fixed batch of
-    `gradient_step_rate`: the seconds per step spent in its batched matmuls (aten::bmm) and in all of its
-    ops, each the median of five windows of `steps` steps, and the FLOPs per step of those matmuls as their
-    shapes say (2·n·m·k·p each; the first layer's ones column and the output layer's zero columns included,
-    since bmm computes them). The profiler adds a little to every op, so the matmuls' share of the step is
+    `gradient_step_rate`: the seconds per step spent in its batched matmuls (aten::bmm and aten::baddbmm)
+    and in all of its ops, each the median of five windows of `steps` steps, and the FLOPs per step of those
+    matmuls as their shapes say (2·n·m·k·p each; the first layer's ones column included, since bmm computes
+    it). The profiler adds a little to every op, so the matmuls' share of the step is
     a slight underestimate; their rate is what they ran at inside the step, caches and all."""
     from torch.profiler import ProfilerActivity, profile
 
@@ -239,8 +239,8 @@ def matmul_profile(name: str, E: int, steps: int, replay_fill: int = 1000) -> di
     for prof in profiles:
         bmm_s = bmm_flops = 0.0
         for ev in prof.key_averages(group_by_input_shape=True):
-            if ev.key == "aten::bmm":
-                (n, m, k), (_, _, p) = ev.input_shapes[:2]
+            if ev.key in ("aten::bmm", "aten::baddbmm"):  # baddbmm's first input is the added term
+                (n, m, k), (_, _, p) = ev.input_shapes[ev.key == "aten::baddbmm" :][:2]
                 bmm_s += ev.self_cpu_time_total / 1e6
                 bmm_flops += 2 * n * m * k * p * ev.count
         all_s = sum(ev.self_cpu_time_total for ev in prof.key_averages()) / 1e6

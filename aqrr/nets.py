@@ -17,12 +17,11 @@ import torch
 MIN_ROWS = 4
 """`forward` computes at least this many rows: MKL's kernels for fewer round differently (see there)."""
 
-MIN_OUT = 16
-"""The output layer is computed at least this wide (zero columns added, then dropped): torch's CPU bmm runs
-[256, 64] @ [64, 5] about three times slower than [256, 64] @ [64, 16] (1.09 ms against 0.38 ms at E = 50
-on the AMD machine), though it does a third of the work."""
+OUT_MIN_ROWS = 16
+"""The output layer computes at least this many rows (the last row repeated, then dropped): with fewer, MKL
+takes kernels that round differently in the last bit (see `_output_layer`)."""
 
-ONE_NET_MIN_ROWS = 16
+ONE_NET_MIN_ROWS = 64
 """The output layer of a single net computes at least this many rows (see `_output_layer`)."""
 
 
@@ -87,15 +86,19 @@ def _at_least_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
 
 def _output_layer(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """h @ w + b [n, rows, A] for the output layer's weight w [n, in, A] and bias b [n, 1, A], computed
-    MIN_OUT columns wide (zero columns, then dropped). A product of one net and fewer than ONE_NET_MIN_ROWS
-    rows is computed with that many (the last row repeated): with more than one thread, MKL splits such a
-    product of 16 columns in a way that rounds differently (seen on the AMD machine)."""
-    n, rows, A = h.shape[0], h.shape[1], w.shape[2]
-    if A < MIN_OUT:
-        w, b = torch.nn.functional.pad(w, (0, MIN_OUT - A)), torch.nn.functional.pad(b, (0, MIN_OUT - A))
-    if n == 1:
-        h = _at_least_rows(h, ONE_NET_MIN_ROWS)
-    return torch.bmm(h, w).add_(b)[:, :rows, :A]
+    transposed, as (wᵀ hᵀ + bᵀ)ᵀ: torch's CPU bmm runs [5, 64] @ [64, 256] about twice as fast as
+    [256, 64] @ [64, 16] and three times as fast as [256, 64] @ [64, 5] (0.63, 1.1 and 1.8 ms for 64 nets on
+    the AMD machine). In MKL's AVX2 branch it gives the 16-column product's sums, bit for bit (every preset's
+    training was compared, docs/learner.md).
+
+    Fewer than OUT_MIN_ROWS rows are computed as that many (the last row repeated), a lone net's fewer than
+    ONE_NET_MIN_ROWS as that many: MKL sends narrower products to kernels that round differently, and with
+    more than one thread splits a lone net's narrow product in a way that does too (seen on the AMD
+    machine, with up to four threads; docs/learner.md, "Matmul rounding")."""
+    rows = h.shape[1]
+    h = _at_least_rows(h, ONE_NET_MIN_ROWS if h.shape[0] == 1 else OUT_MIN_ROWS)
+    q = torch.baddbmm(b.transpose(1, 2), w.transpose(1, 2), h.transpose(1, 2))
+    return q.transpose(1, 2)[:, :rows].contiguous()  # a transposed view: argmax over it ran 10x slower
 
 
 def _first_layer(flat: torch.Tensor, sizes: tuple[int, ...]) -> torch.Tensor:
@@ -117,8 +120,7 @@ def forward(flat: torch.Tensor, sizes: tuple[int, ...], x1: torch.Tensor) -> tor
     (set by `import aqrr`), a row's Q at the study's layer sizes is bitwise the same whichever batch it is
     computed in (tested), so the learner's target cache holds exactly what the uncached target computes.
     Tiny products (rows × in × out under a few hundred, toy nets only) take yet another path and may differ
-    in the last bit. The output layer is computed MIN_OUT wide (see there); the result is a view of its
-    first A columns."""
+    in the last bit. The output layer is computed transposed (see there); the result is a transposed view."""
     if x1.shape[1] < MIN_ROWS:
         return forward(flat, sizes, _at_least_rows(x1, MIN_ROWS))[:, : x1.shape[1]]
     params = unflatten(flat, sizes)

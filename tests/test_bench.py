@@ -66,14 +66,13 @@ def test_gradient_step_timing_runs_every_preset(name):
 def test_matmul_profile_counts_every_matmul_of_a_step_by_hand(capfd):
     # One step with the target cache: the online net on s and s' (2B rows, ones-extended input), then the
     # written-out backward on the B rows of s (weight gradients of all three layers, input gradients of the
-    # top two). No sync falls in the profiled steps, so no cache refresh. The forward computes the output
-    # layer 16 columns wide (nets.MIN_OUT), the backward takes its 5 real ones.
+    # top two). No sync falls in the profiled steps, so no cache refresh. The forward's output layer is a
+    # baddbmm (computed transposed, nets._output_layer), the rest are bmm; both are counted.
     E, B = 3, 128
-    forward_row = 2 * (11 * 64 + 64 * 64 + 64 * 16)  # one row through the net, the ones column included
-    per_row = 2 * (11 * 64 + 64 * 64 + 64 * 5)
+    per_row = 2 * (11 * 64 + 64 * 64 + 64 * 5)  # one row through the net, the ones column included
     backward = B * per_row + 2 * B * (5 * 64 + 64 * 64)  # weight gradients, then the two input gradients
     prof = matmul_profile("ddqn", E=E, steps=2)
-    assert prof["bmm_flops_per_step"] == E * (2 * B * forward_row + backward)
+    assert prof["bmm_flops_per_step"] == E * (2 * B * per_row + backward)
     assert 0 < prof["bmm_s_per_step"] < prof["ops_s_per_step"]
     # torch's profiler writes "USDT: profiler_start" lines from C++ on every window; the bench hides them.
     assert "USDT" not in capfd.readouterr().err

@@ -404,14 +404,15 @@ def test_package_exports_the_learner_api():
 # --- the target cache --------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("threads", [1, 2, 4])
 def test_a_row_gets_the_same_q_alone_as_inside_a_batch(threads):
-    """forward() computes fewer than four rows as four (one net's output layer: fewer than 16 as 16), and
-    `import aqrr` puts MKL on its AVX2 branch, so a row's Q is bitwise independent of its batch, wherever
-    it sits and however many nets share the call: the property the target cache and the seeds'
-    independence of their batch-mates rest on (on an AMD EPYC, MKL's default kernels round the output
-    layer's rows by their place in the call, and one to three rows differently; with two threads, one
-    net's 16-column output layer on fewer than 16 rows differently again)."""
+    """forward() computes fewer than four rows as four (its output layer fewer than 16 as 16, or one net's
+    fewer than 64 as 64), and `import aqrr` puts MKL on its AVX2 branch, so a row's Q is bitwise
+    independent of its batch, wherever it sits and however many nets share the call: the property the
+    target cache and the seeds' independence of their batch-mates rest on (on an AMD EPYC, MKL's default
+    kernels round the output layer's rows by their place in the call, and one to three rows differently;
+    the transposed output layer rounds fewer than 16 rows differently, and with two to four threads a lone
+    net's fewer than 64)."""
     sizes = (10, 64, 64, 5)
     flat = flatten(init_params(range(6), sizes))
     x = with_ones(torch.rand(6, 300, 10, generator=torch.Generator().manual_seed(0)))
