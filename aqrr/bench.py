@@ -220,8 +220,8 @@ def matmul_profile(name: str, E: int, steps: int, replay_fill: int = 1000) -> di
     `gradient_step_rate`: the seconds per step spent in its batched matmuls (aten::bmm and aten::baddbmm)
     and in all of its ops, each the median of five windows of `steps` steps, and the FLOPs per step of those
     matmuls as their shapes say (2·n·m·k·p each; the first layer's ones column included, since bmm computes
-    it). The profiler adds a little to every op, so the matmuls' share of the step is
-    a slight underestimate; their rate is what they ran at inside the step, caches and all."""
+    it). The profiler adds a little to every op, so the matmuls' share of the step is a slight
+    underestimate; their rate is what they ran at inside the step, caches and all."""
     from torch.profiler import ProfilerActivity, profile
 
     learner, batch, active = _fixed_batch_learner(name, E, "cpu", replay_fill)

@@ -411,8 +411,8 @@ def test_a_row_gets_the_same_q_alone_as_inside_a_batch(threads):
     independent of its batch, wherever it sits and however many nets share the call: the property the
     target cache and the seeds' independence of their batch-mates rest on (on an AMD EPYC, MKL's default
     kernels round the output layer's rows by their place in the call, and one to three rows differently;
-    the transposed output layer rounds fewer than 16 rows differently, and with two to four threads a lone
-    net's fewer than 64)."""
+    the transposed output layer rounds fewer than 16 rows differently, and with t threads a lone net's
+    fewer than 12·t; docs/learner.md, "Matmul rounding")."""
     sizes = (10, 64, 64, 5)
     flat = flatten(init_params(range(6), sizes))
     x = with_ones(torch.rand(6, 300, 10, generator=torch.Generator().manual_seed(0)))
