@@ -98,7 +98,7 @@ def _output_layer(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Te
     rows = h.shape[1]
     h = _at_least_rows(h, ONE_NET_MIN_ROWS if h.shape[0] == 1 else OUT_MIN_ROWS)
     q = torch.baddbmm(b.transpose(1, 2), w.transpose(1, 2), h.transpose(1, 2))
-    return q.transpose(1, 2)[:, :rows].contiguous()  # a transposed view: argmax over it ran 10x slower
+    return q.transpose(1, 2)[:, :rows].contiguous()  # argmax over the transposed view ran 10x slower
 
 
 def _first_layer(flat: torch.Tensor, sizes: tuple[int, ...]) -> torch.Tensor:
@@ -120,7 +120,7 @@ def forward(flat: torch.Tensor, sizes: tuple[int, ...], x1: torch.Tensor) -> tor
     (set by `import aqrr`), a row's Q at the study's layer sizes is bitwise the same whichever batch it is
     computed in (tested), so the learner's target cache holds exactly what the uncached target computes.
     Tiny products (rows × in × out under a few hundred, toy nets only) take yet another path and may differ
-    in the last bit. The output layer is computed transposed (see there); the result is a transposed view."""
+    in the last bit. The output layer is computed transposed (see there)."""
     if x1.shape[1] < MIN_ROWS:
         return forward(flat, sizes, _at_least_rows(x1, MIN_ROWS))[:, : x1.shape[1]]
     params = unflatten(flat, sizes)
