@@ -14,8 +14,8 @@ import mmap
 
 import numpy as np
 import torch
-from scipy.signal import lfilter
 
+from aqrr.geometry import kernel
 from aqrr.nets import with_ones
 
 # Fields of a batch that are views into its "states" (s and s' side by side, ones-extended).
@@ -23,8 +23,22 @@ STATE_VIEWS = ("obs", "next_obs")
 
 
 def reward_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
-    """r'_t = r_t + Σ_{k=1}^{T-1-t} γ^k r_{t+k} over one episode (paper Formulas 7 and 8)."""
-    return lfilter([1.0], [1.0, -gamma], rewards[::-1])[::-1]
+    """r'_t = r_t + Σ_{k=1}^{T-1-t} γ^k r_{t+k} over one episode (paper Formulas 7 and 8), float64.
+
+    The backward recursion r'_t = r_t + γ r'_{t+1}, compiled: it gives scipy.signal.lfilter's sums bit for
+    bit (tested), without importing scipy.signal, which took a third of `import aqrr.learner` (2.4 of 7.7 s
+    on the AMD machine) in every train stage's kernel and worker server."""
+    out = np.empty(len(rewards))
+    _reward_to_go(np.asarray(rewards, np.float64), float(gamma), out)
+    return out
+
+
+@kernel
+def _reward_to_go(rewards, gamma, out):
+    acc = 0.0
+    for t in range(rewards.shape[0] - 1, -1, -1):
+        acc = rewards[t] + gamma * acc
+        out[t] = acc
 
 
 def stored_returns(rewards, lengths, terminated_at_end, e_idx, t_idx, n_step, gamma):

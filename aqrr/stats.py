@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from scipy import stats as _st
 
 CONFIDENCE = 0.95
 N_RESAMPLES = 5000
@@ -47,6 +46,14 @@ class Estimate:
 
 
 NAN = Estimate(float("nan"), float("nan"), float("nan"), 0)
+
+
+def _scipy_stats():
+    """scipy.stats, imported on first use: a train stage needs only `per_training`, and the import took
+    about 1.7 s of every train stage's start on the AMD machine."""
+    import scipy.stats
+
+    return scipy.stats
 
 
 def _clean(x) -> np.ndarray:
@@ -78,7 +85,7 @@ def bootstrap_ci(
     n = int(sum(s.size for s in clean))
     # Keep each vectorised call near 1e7 numbers so a 10,000-observation pool fits in memory.
     batch = max(1, min(n_resamples, 10_000_000 // n))
-    res = _st.bootstrap(
+    res = _scipy_stats().bootstrap(
         tuple(clean),
         statistic,
         n_resamples=n_resamples,
@@ -103,7 +110,7 @@ def _mean(*samples, axis=-1):
 
 
 def _iqm(*samples, axis=-1):
-    return _st.trim_mean(_pooled(*samples), 0.25, axis=-1)
+    return _scipy_stats().trim_mean(_pooled(*samples), 0.25, axis=-1)
 
 
 def _median(*samples, axis=-1):
@@ -118,7 +125,7 @@ def mean_ci(x, **kw) -> Estimate:
 def iqm(x) -> float:
     """Interquartile mean: the mean of the middle 50% (scipy's trim_mean with 25% cut from each end)."""
     a = _clean(x)
-    return float(_st.trim_mean(a, 0.25)) if a.size else float("nan")
+    return float(_scipy_stats().trim_mean(a, 0.25)) if a.size else float("nan")
 
 
 def iqm_ci(strata: Sequence, **kw) -> Estimate:
@@ -142,7 +149,7 @@ def prob_improvement(x, y) -> float:
 def _poi(x, y, axis=-1):
     # Ranks of the pooled sample give U = (sum of x's midranks) - n(n+1)/2; midranks make a tie count 1/2.
     n, m = x.shape[-1], y.shape[-1]
-    ranks = _st.rankdata(np.concatenate([x, y], axis=-1), axis=-1)
+    ranks = _scipy_stats().rankdata(np.concatenate([x, y], axis=-1), axis=-1)
     u = ranks[..., :n].sum(axis=-1) - n * (n + 1) / 2
     return u / (n * m)
 
@@ -186,7 +193,7 @@ def mean_band(x: np.ndarray, *, confidence: float = CONFIDENCE, n_resamples: int
     mean = np.nanmean(x, axis=0)
     if x.shape[0] < 2:
         return mean, mean.copy(), mean.copy()
-    res = _st.bootstrap(
+    res = _scipy_stats().bootstrap(
         (x,),
         lambda a, axis: np.nanmean(a, axis=axis),
         n_resamples=n_resamples,

@@ -72,6 +72,22 @@ def test_without_redistribution_transitions_enter_after_n_minus_1_steps():
     assert counts == [0, 0, 1, 1, 3]
 
 
+def test_reward_to_go_is_lfilters_result_bit_for_bit():
+    """The compiled recursion replaced scipy.signal.lfilter (the study's runs were trained with lfilter): the
+    same float64 sums, on the env's reward scale and on wilder ones, for episodes of 1 to 1000 steps."""
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(0)
+    for length in (1, 2, 3, 17, 1000):
+        for rewards in (
+            rng.choice([-1.0, -0.01, 0.0, 0.2, 1.0], size=length) * rng.uniform(0.5, 2.0, size=length),
+            rng.normal(0.0, 1e3, size=length),
+        ):
+            for gamma in (0.6, 0.99, 0.5):
+                want = lfilter([1.0], [1.0, -gamma], rewards[::-1])[::-1]
+                assert np.array_equal(reward_to_go(rewards, gamma), want)
+
+
 def test_redistribution_of_a_four_step_episode_by_hand():
     gamma = 0.5
     rewards = [1.0, 2.0, 3.0, 4.0]
