@@ -2,8 +2,8 @@
 
 The budget (documented in docs/learner.md): 8 seeds x 500 episodes, ε decaying over 250 episodes, γ = 0.99
 (the paper's 0.6 is for path planning), Adam lr 5e-4, target sync every 250 gradient steps, a buffer that
-holds a whole training (250k); everything else is the `ddqn` preset. About 0.8 M env steps in all, on two
-worker processes; several minutes on this 2-core machine, hence `slow`.
+holds a whole training (250k), no target cache; everything else is the `ddqn` preset. About 0.8 M env steps
+in all, on two worker processes; several minutes on this 2-core machine, hence `slow`.
 """
 
 import gymnasium as gym
@@ -17,8 +17,13 @@ from aqrr.nets import q_values
 
 CARTPOLE = preset("ddqn").replace(
     gamma=0.99, lr=5e-4, episodes=500, eps_decay_episodes=250, target_sync=250, max_episode_steps=500,
-    learning_starts=1000, buffer_size=250_000,
+    learning_starts=1000, buffer_size=250_000, target_cache=False,
 )  # fmt: skip
+# target_cache=False: with one snapshot and a buffer of up to 125k transitions per seed, each sync's refresh
+# evaluates more rows (size / 250 per step) than the 128 next states per step it saves; the same bits either
+# way (checked over the first 20,000 steps, which took 149 s without it and 177 s with it, back to back on a
+# slow AMD host; ad hoc). The whole test's training took 690 s without it, against 737 s with it in a run at
+# another time.
 
 
 def greedy_returns(weights, n_seeds: int, episodes: int, seed: int) -> np.ndarray:

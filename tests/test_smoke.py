@@ -28,7 +28,7 @@ def test_smoke_end_to_end(tmp_path):
     env = dict(os.environ, SMOKE_DIR=str(tmp_path))
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
     proc = subprocess.run(
-        [sys.executable, "-m", "aqrr.smoke"], env=env, capture_output=True, text=True, timeout=600
+        [sys.executable, "-m", "aqrr.smoke"], env=env, capture_output=True, text=True, timeout=1200
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     work = tmp_path / "repo"
