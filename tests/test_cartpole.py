@@ -22,8 +22,8 @@ CARTPOLE = preset("ddqn").replace(
 # target_cache=False: with one snapshot and a buffer of up to 125k transitions per seed, each sync's refresh
 # evaluates more rows (size / 250 per step) than the 128 next states per step it saves; the same bits either
 # way (checked over the first 20,000 steps, which took 149 s without it and 177 s with it, back to back on a
-# slow AMD host; ad hoc). The whole test's training took 690 s without it, against 737 s with it in a run at
-# another time.
+# slow AMD host; ad hoc). The whole test took 692 s without it, against 737 s with it in a run at another
+# time.
 
 
 def greedy_returns(weights, n_seeds: int, episodes: int, seed: int) -> np.ndarray:
