@@ -254,6 +254,7 @@ def sb3_rate(steps: int) -> float | None:
     try:
         import gymnasium as gym
         from stable_baselines3 import DQN
+        from stable_baselines3.common.logger import Logger
     except ImportError:
         return None
     cfg = preset("ddqn")
@@ -274,6 +275,8 @@ def sb3_rate(steps: int) -> float | None:
         seed=0,
         verbose=0,
     )
+    # SB3's default logger makes an empty SB3-<time> folder in the temp dir at every learn(); log nowhere.
+    model.set_logger(Logger(folder=None, output_formats=[]))
     model.learn(total_timesteps=cfg.learning_starts + 100)
     t = time.perf_counter()
     model.learn(total_timesteps=steps, reset_num_timesteps=False)

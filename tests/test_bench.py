@@ -82,3 +82,16 @@ def test_learner_rate_is_the_median_of_its_repeats():
     rate, _, rates = learner_rate("aqrr", 2, 30, learning_starts=40, settle=10, repeats=3)
     assert len(rates) == 3 and all(r > 0 for r in rates)
     assert rate == sorted(rates)[1]
+
+
+def test_sb3_rate_leaves_no_log_folder(tmp_path, monkeypatch):
+    """SB3's default logger makes an SB3-<time> folder in the temp dir at every learn(); ours, none."""
+    pytest.importorskip("stable_baselines3")
+    import tempfile
+
+    from aqrr.bench import sb3_rate
+
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    assert sb3_rate(50) > 0
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith("SB3-")] == []
