@@ -650,6 +650,22 @@ def _shard_main(k: int, queue, threads: int, args: dict) -> None:
         queue.put(("error", k, (exc, traceback.format_exc())))
 
 
+def stop_worker_server() -> None:
+    """Stop the processes that `train(..., workers > 1)` leaves running in this process for the next such
+    call: multiprocessing's forkserver and its resource tracker (which the queue's locks registered with).
+
+    A Jupyter kernel (papermill's too) with either still running is killed at shutdown before multiprocessing
+    removes its temp dir, which left a /tmp/pymp-* folder per train stage; the train notebook calls this once
+    it has trained. A script needs nothing: its exit stops them. A later `train(..., workers > 1)` starts them
+    anew. Both stops are private methods, present in CPython since 3.8."""
+    from multiprocessing import forkserver, resource_tracker
+
+    for server in (forkserver._forkserver, resource_tracker._resource_tracker):
+        stop = getattr(server, "_stop", None)
+        if stop is not None:
+            stop()
+
+
 def _train_sharded(seeds, out, workers: int, dims, progress: bool, shard_args: dict) -> TrainResult:
     """train() with the seeds split over `workers` processes; `shard_args` are train's other arguments."""
     import multiprocessing as mp

@@ -36,7 +36,7 @@ from aqrr import config as C
 from aqrr import plotting
 from aqrr import recording as rec
 from aqrr.evaluate import evaluate, save_eval
-from aqrr.learner import train
+from aqrr.learner import stop_worker_server, train
 from aqrr.scenarios import make_map
 from aqrr.stats import per_training
 
@@ -84,6 +84,7 @@ res = train(
     workers=int(workers),
 )
 train_s = time.time() - t0
+stop_worker_server()  # else the kernel is killed at shutdown and leaves a /tmp/pymp-* folder behind
 # The checkpoint (replay buffers included: hundreds of MB at 100 seeds) only serves to resume an interrupted
 # training. A finished stage never needs it, and DVC would cache a copy of it for every stage.
 # With several workers, out/shards/ holds each worker's own run directory and checkpoint: the merged files

@@ -15,7 +15,7 @@ import torch
 from aqrr.cli import main
 from aqrr.config import PRESETS, ConfigError, preset
 from aqrr.evaluate import evaluate, held_out_map_seeds
-from aqrr.learner import StoppedEarly, TrainingDiverged, train
+from aqrr.learner import StoppedEarly, TrainingDiverged, stop_worker_server, train
 
 SMALL = {"learning_starts": 64, "batch_size": 32, "buffer_size": 2000, "target_sync": 20}
 
@@ -346,3 +346,18 @@ def test_a_fresh_run_replaces_the_checkpoints_an_earlier_run_left(tmp_path):
     train(cfg, [0, 1], out=tmp_path, progress=False)  # fresh, one worker: the shards are stale
     assert not (tmp_path / "shards").exists()
     train(cfg, [0, 1], out=tmp_path, progress=False, resume=True)  # resumes this run, with one worker
+
+
+def test_stop_worker_server_stops_both_helpers_and_workers_start_again():
+    """The train notebook stops the forkserver and the resource tracker once it has trained (a Jupyter kernel
+    with them running is killed at shutdown, leaving its temp dir); a later training must start them anew."""
+    from multiprocessing import forkserver, resource_tracker
+
+    cfg = preset("ddqn").replace(episodes=1, **SMALL)
+    first = train(cfg, [0, 1], progress=False, workers=2)
+    assert forkserver._forkserver._forkserver_pid is not None
+    stop_worker_server()
+    assert forkserver._forkserver._forkserver_pid is None and resource_tracker._resource_tracker._pid is None
+    again = train(cfg, [0, 1], progress=False, workers=2)
+    assert _no_wall(first.episodes).equals(_no_wall(again.episodes))
+    stop_worker_server()
