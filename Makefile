@@ -5,7 +5,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: venv test test-fast lint study smoke bench clean
+.PHONY: venv test test-fast lint study smoke bench cartpole clean
 
 venv: $(STAMP)
 
@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
 	touch $(STAMP)
 
-# The README's test command: lint, then every test including the slow ones (CartPole, smoke pipeline).
+# The README's test command: lint, then every test including the slow one (the smoke pipeline).
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -m "slow or not slow" -q
@@ -39,6 +39,10 @@ smoke: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/aqrr bench
+
+# ddqn solving CartPole-v1 at the budget of docs/learner.md: minutes, so a command rather than a test.
+cartpole: $(STAMP)
+	$(BIN)/aqrr cartpole
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

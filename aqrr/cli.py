@@ -1,4 +1,4 @@
-"""`aqrr train | evaluate | bench`: the command line over the Python API (aqrr.train, aqrr.evaluate)."""
+"""`aqrr train | evaluate | bench | cartpole`: the command line over the Python API."""
 
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="aqrr",
         description="AQRR-DDQN reproduction: train the DDQN family as a batch of seeds, evaluate greedily, "
-        "benchmark. Variants: " + ", ".join(PRESETS) + ".",
+        "benchmark, show ddqn solving CartPole-v1. Variants: " + ", ".join(PRESETS) + ".",
     )
     parser.add_argument(
         "--threads",
@@ -172,6 +172,28 @@ def build_parser() -> argparse.ArgumentParser:
         default=os.cpu_count() or 1,
         help="worker processes for the second E > 1 measurement (default: the CPU count)",
     )
+
+    c = sub.add_parser(
+        "cartpole",
+        help="show ddqn solving CartPole-v1 (several minutes)",
+        description="Train the ddqn preset on CartPole-v1 through gymnasium.make_vec with the budget of "
+        "docs/learner.md (gamma 0.99, lr 5e-4, 500 episodes per seed, a buffer of a whole training, ...) "
+        "and judge each seed's final weights by its mean return over 10 greedy episodes. Solved when the "
+        "median over the seeds is at least 475 (gymnasium's threshold). Exit code 0 when solved, 1 when not. "
+        "One torch thread per worker, as the documented results were measured.",
+    )
+    c.add_argument("--seeds", type=_positive, default=8, help="training seeds 0 .. N-1 (default 8)")
+    c.add_argument(
+        "--episodes",
+        type=_positive,
+        default=None,
+        help="episodes per seed (default: the budget's 500; fewer only checks the plumbing)",
+    )
+    c.add_argument(
+        "--workers", type=_positive, default=2, help="processes to split the seeds over (default 2)"
+    )
+    c.add_argument("--json", action="store_true", help="print the result as JSON")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -240,6 +262,24 @@ def _evaluate(args) -> None:
     print(json.dumps(summary, indent=2))
 
 
+def _cartpole(args) -> int:
+    from aqrr.cartpole import solve_cartpole
+
+    result = solve_cartpole(args.seeds, args.episodes, args.workers, progress=not args.quiet)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        returns = ", ".join(f"{r:g}" for r in result["greedy_returns"])
+        print(
+            f"ddqn on CartPole-v1, {result['seeds']} seeds x {result['episodes']} episodes "
+            f"({result['env_steps']:,} env steps, {result['train_seconds']:.0f} s of training)\n"
+            f"greedy returns: {returns}\n"
+            f"median {result['median_greedy_return']:g}: "
+            + ("solved" if result["solved"] else f"not solved (needs >= {result['threshold']:g})")
+        )
+    return 0 if result["solved"] else 1
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.threads is not None:
@@ -251,6 +291,8 @@ def main(argv=None) -> int:
             _train(args)
         elif args.command == "evaluate":
             _evaluate(args)
+        elif args.command == "cartpole":
+            return _cartpole(args)
         else:
             from aqrr.bench import run_bench
 

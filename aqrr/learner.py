@@ -501,7 +501,7 @@ def train(
         total=E * cfg.episodes,
         initial=int(loop.episode.sum()),
         disable=not progress,
-        desc=f"train {scenario}",
+        desc=f"train {scenario if env_id == PATH_PLANNING else env_id}",
         unit="ep",
         smoothing=0.05,
     )
@@ -697,10 +697,11 @@ def _train_sharded(seeds, out, workers: int, dims, progress: bool, shard_args: d
         args = {**shard_args, "seeds": group, "out": None if out is None else out / "shards" / str(k)}
         procs.append(ctx.Process(target=_shard_main, args=(k, queue, threads, args), daemon=True))
         procs[-1].start()
+    task = shard_args["scenario"] if shard_args["env_id"] == PATH_PLANNING else shard_args["env_id"]
     bar = tqdm(
         total=len(seeds) * cfg.episodes,
         disable=not progress,
-        desc=f"train {shard_args['scenario']} ({workers} workers)",
+        desc=f"train {task} ({workers} workers)",
         unit="ep",
         smoothing=0.05,
     )

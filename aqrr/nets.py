@@ -89,7 +89,7 @@ def _output_layer(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Te
     transposed, as (wᵀ hᵀ + bᵀ)ᵀ: torch's CPU bmm runs [5, 64] @ [64, 256] about twice as fast as
     [256, 64] @ [64, 16] and three times as fast as [256, 64] @ [64, 5] (0.63, 1.1 and 1.8 ms for 64 nets on
     the AMD machine). In MKL's AVX2 branch it gives the 16-column product's sums, bit for bit, for the study's
-    five actions (every preset's training was compared, docs/learner.md); for CartPole's two it does not.
+    five actions (every preset's training was compared, docs/speed.md); for CartPole's two it does not.
 
     Fewer than OUT_MIN_ROWS rows are computed as that many (the last row repeated), a lone net's fewer than
     ONE_NET_MIN_ROWS as that many: MKL sends narrower products to kernels that round differently, and with

@@ -1,60 +1,65 @@
-"""The learner is not tied to the path-planning env: `ddqn` solves CartPole-v1 through gymnasium.make_vec.
+"""`aqrr cartpole`: its greedy evaluation and its plumbing. The full budget (several minutes) is not run here:
+it is a benchmark-like command, and its measured results are in docs/learner.md ("Beyond path planning")."""
 
-The budget (documented in docs/learner.md): 8 seeds x 500 episodes, ε decaying over 250 episodes, γ = 0.99
-(the paper's 0.6 is for path planning), Adam lr 5e-4, target sync every 250 gradient steps, a buffer that
-holds a whole training (250k), no target cache; everything else is the `ddqn` preset. About 0.8 M env steps
-in all, on two worker processes; several minutes on this 2-core machine, hence `slow`.
-"""
+import json
 
 import gymnasium as gym
 import numpy as np
-import pytest
 import torch
 
-from aqrr.config import preset
-from aqrr.learner import train
-from aqrr.nets import q_values
-
-CARTPOLE = preset("ddqn").replace(
-    gamma=0.99, lr=5e-4, episodes=500, eps_decay_episodes=250, target_sync=250, max_episode_steps=500,
-    learning_starts=1000, buffer_size=250_000, target_cache=False,
-)  # fmt: skip
-# target_cache=False: with one snapshot and a buffer of up to 125k transitions per seed, each sync's refresh
-# evaluates more rows (size / 250 per step) than the 128 next states per step it saves; the same bits either
-# way (checked over the first 20,000 steps, which took 149 s without it and 177 s with it, back to back on a
-# slow AMD host; ad hoc). The whole test took 692 s without it, against 737 s with it in a run at another
-# time.
+from aqrr.cartpole import CARTPOLE, greedy_returns
+from aqrr.cli import main
+from aqrr.nets import init_params, q_values
 
 
-def greedy_returns(weights, n_seeds: int, episodes: int, seed: int) -> np.ndarray:
-    """Mean greedy return per training seed over `episodes` CartPole episodes, all in one vector env."""
-    env = gym.make_vec("CartPole-v1", num_envs=n_seeds * episodes, vectorization_mode="sync")
-    obs, _ = env.reset(seed=seed)
-    total = np.zeros(n_seeds * episodes)
-    running = np.ones(n_seeds * episodes, bool)
-    while running.any():
-        with torch.no_grad():
-            x = torch.as_tensor(obs, dtype=torch.float32).view(n_seeds, episodes, -1)
-            action = q_values(weights, x).argmax(-1).view(-1).numpy()
-        obs, reward, terminated, truncated, _ = env.step(action)
-        total += reward * running
-        running &= ~(terminated | truncated)
-    return total.reshape(n_seeds, episodes).mean(axis=1)
+def test_greedy_returns_are_each_seeds_mean_over_its_own_seeded_episodes():
+    """Against a plain loop over single envs: sub-env j is seeded 1000 + j and plays training seed
+    j // episodes, and a return stops counting at its episode's end."""
+    n_seeds, episodes = 3, 4
+    weights = init_params([5, 6, 7], (4, *CARTPOLE.hidden, 2))
+    got = greedy_returns(weights, n_seeds, episodes, seed=1000)
+    want = np.zeros((n_seeds, episodes))
+    for j in range(n_seeds * episodes):
+        seed_weights = [w[j // episodes : j // episodes + 1] for w in weights]
+        env = gym.make("CartPole-v1")
+        obs, _ = env.reset(seed=1000 + j)
+        done = False
+        while not done:
+            with torch.no_grad():
+                x = torch.as_tensor(obs, dtype=torch.float32).view(1, 1, -1)
+                action = int(q_values(seed_weights, x).argmax(-1))
+            obs, reward, terminated, truncated, _ = env.step(action)
+            want[j // episodes, j % episodes] += reward
+            done = terminated or truncated
+    np.testing.assert_array_equal(got, want.mean(axis=1))
+    assert len(set(want.ravel())) > 1  # the episodes differ, so a wrong seeding or grouping would show
 
 
-@pytest.fixture
-def one_thread():
-    """The budget was measured with one torch thread; float sums may round differently with more."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+def test_cartpole_command_reports_every_seed_and_exits_1_when_not_solved(capsys):
+    """Two episodes end before learning starts (1,000 stored transitions), so the nets are untrained and far
+    from 475; the verdict and the exit code must say so. Two workers, and the thread count is restored."""
+    threads = torch.get_num_threads()
+    code = main(["cartpole", "--seeds", "3", "--episodes", "2", "--workers", "2", "--json"])
+    captured = capsys.readouterr()
+    out = json.loads(captured.out)
+    assert "train CartPole-v1 (2 workers)" in captured.err  # the progress bar names the env, not a scenario
+    assert torch.get_num_threads() == threads
+    assert out["seeds"] == 3 and out["episodes"] == 2 and out["workers"] == 2
+    assert len(out["greedy_returns"]) == 3 and all(9 <= r <= 500 for r in out["greedy_returns"])
+    assert out["median_greedy_return"] == float(np.median(out["greedy_returns"]))
+    assert 3 * 2 * 8 <= out["env_steps"] < 1000  # every episode lasts at least 8 steps
+    assert out["solved"] is False and code == 1
 
 
-@pytest.mark.slow
-def test_ddqn_solves_cartpole(one_thread):
-    """Judged on the final weights, so DQN's late collapses count against it: the median training must
-    solve it (greedy return >= 475, gymnasium's threshold for CartPole-v1), not the best one."""
-    result = train(CARTPOLE, list(range(8)), env_id="CartPole-v1", progress=False, workers=2)
-    returns = greedy_returns(result.weights, 8, episodes=10, seed=1000)
-    assert np.median(returns) >= 475, returns
+def test_cartpole_command_prints_a_summary_and_rejects_bad_input(capsys):
+    assert main(["cartpole", "--seeds", "1", "--episodes", "1", "--workers", "1"]) == 1
+    captured = capsys.readouterr()
+    assert "train CartPole-v1" in captured.err
+    text = captured.out
+    assert "ddqn on CartPole-v1, 1 seeds x 1 episodes" in text and "not solved (needs >= 475)" in text
+    try:
+        main(["cartpole", "--seeds", "0"])
+    except SystemExit as exit:
+        assert exit.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--seeds" in err and "must be > 0" in err
