@@ -67,8 +67,8 @@ def solve_cartpole(
     from aqrr.config import ConfigError
     from aqrr.learner import train
 
-    if seeds < 1 or (episodes is not None and episodes < 1):
-        raise ConfigError("seeds and episodes must be > 0")
+    if seeds < 1 or workers < 1 or (episodes is not None and episodes < 1):
+        raise ConfigError(f"seeds, episodes and workers must be > 0, got {seeds}, {episodes}, {workers}")
     cfg = CARTPOLE if episodes is None else CARTPOLE.replace(episodes=episodes)
     workers = min(workers, seeds)
     before = torch.get_num_threads()

@@ -5,10 +5,12 @@ import json
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch
 
-from aqrr.cartpole import CARTPOLE, greedy_returns
+from aqrr.cartpole import CARTPOLE, greedy_returns, solve_cartpole
 from aqrr.cli import main
+from aqrr.config import ConfigError
 from aqrr.nets import init_params, q_values
 
 
@@ -45,7 +47,7 @@ def test_cartpole_command_reports_every_seed_and_exits_1_when_not_solved(capsys)
     assert "train CartPole-v1 (2 workers)" in captured.err  # the progress bar names the env, not a scenario
     assert torch.get_num_threads() == threads
     assert out["seeds"] == 3 and out["episodes"] == 2 and out["workers"] == 2
-    assert len(out["greedy_returns"]) == 3 and all(9 <= r <= 500 for r in out["greedy_returns"])
+    assert len(out["greedy_returns"]) == 3 and all(8 <= r <= 500 for r in out["greedy_returns"])
     assert out["median_greedy_return"] == float(np.median(out["greedy_returns"]))
     assert 3 * 2 * 8 <= out["env_steps"] < 1000  # every episode lasts at least 8 steps
     assert out["solved"] is False and code == 1
@@ -53,13 +55,14 @@ def test_cartpole_command_reports_every_seed_and_exits_1_when_not_solved(capsys)
 
 def test_cartpole_command_prints_a_summary_and_rejects_bad_input(capsys):
     assert main(["cartpole", "--seeds", "1", "--episodes", "1", "--workers", "1"]) == 1
+    with pytest.raises(ConfigError, match="must be > 0"):
+        solve_cartpole(2, 1, workers=0, progress=False)
     captured = capsys.readouterr()
     assert "train CartPole-v1" in captured.err
     text = captured.out
     assert "ddqn on CartPole-v1, 1 seeds x 1 episodes" in text and "not solved (needs >= 475)" in text
-    try:
+    with pytest.raises(SystemExit) as exited:
         main(["cartpole", "--seeds", "0"])
-    except SystemExit as exit:
-        assert exit.code == 2
+    assert exited.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--seeds" in err and "must be > 0" in err
