@@ -22,7 +22,7 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -m "slow or not slow" -q
 
-# Everything but the slow tests, for the edit-test loop.
+# Everything but the slow test (the smoke pipeline), for the edit-test loop.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow" -q
 

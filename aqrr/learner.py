@@ -501,7 +501,7 @@ def train(
         total=E * cfg.episodes,
         initial=int(loop.episode.sum()),
         disable=not progress,
-        desc=f"train {scenario if env_id == PATH_PLANNING else env_id}",
+        desc=f"train {_task(scenario, env_id)}",
         unit="ep",
         smoothing=0.05,
     )
@@ -650,6 +650,12 @@ def _shard_main(k: int, queue, threads: int, args: dict) -> None:
         queue.put(("error", k, (exc, traceback.format_exc())))
 
 
+def _task(scenario: str, env_id: str) -> str:
+    """What a progress bar names: the scenario on the path-planning env, else the env (a scenario means
+    nothing to CartPole)."""
+    return scenario if env_id == PATH_PLANNING else env_id
+
+
 def stop_worker_server() -> None:
     """Stop the processes that `train(..., workers > 1)` leaves running in this process for the next such
     call: multiprocessing's forkserver and its resource tracker (which the queue's locks registered with).
@@ -697,11 +703,10 @@ def _train_sharded(seeds, out, workers: int, dims, progress: bool, shard_args: d
         args = {**shard_args, "seeds": group, "out": None if out is None else out / "shards" / str(k)}
         procs.append(ctx.Process(target=_shard_main, args=(k, queue, threads, args), daemon=True))
         procs[-1].start()
-    task = shard_args["scenario"] if shard_args["env_id"] == PATH_PLANNING else shard_args["env_id"]
     bar = tqdm(
         total=len(seeds) * cfg.episodes,
         disable=not progress,
-        desc=f"train {task} ({workers} workers)",
+        desc=f"train {_task(shard_args['scenario'], shard_args['env_id'])} ({workers} workers)",
         unit="ep",
         smoothing=0.05,
     )
