@@ -283,6 +283,29 @@ def sb3_rate(steps: int) -> float | None:
     return steps / (time.perf_counter() - t)
 
 
+SHARED_CORES_SCALING = 0.8
+"""Below this fraction of its extra threads (1.6× for two threads over one), the multi-thread matmul reference
+says the cores were not all ours: clean runs on the development VM read 1.76–2.26× with two threads, runs
+with the host's second core shared 1.30× (docs/speed.md)."""
+
+
+def shared_cores_warning(reference: dict[int, float], threads: dict[int, int]) -> str | None:
+    """A one-line warning when the matmul reference with more threads ran less than SHARED_CORES_SCALING of
+    the threads' ratio faster than with the fewest (`reference` and `threads` keyed by worker count, as in
+    run_bench), else None. Then the workers' rates are unreliable, and their FLOP utilisation, against a
+    reference slowed the same way, flatters them."""
+    lo = min(threads)
+    for w in sorted(threads):
+        ratio, expected = reference[w] / reference[lo], threads[w] / threads[lo]
+        if expected > 1 and ratio < SHARED_CORES_SCALING * expected:
+            return (
+                f"warning: the matmul reference ran only {ratio:.2f}x faster with {threads[w]} threads than "
+                f"with {threads[lo]}: the cores look shared with other work, so the {w}-worker figures "
+                "are unreliable and their FLOP utilisation reads high"
+            )
+    return None
+
+
 def run_bench(
     quick: bool = False, as_json: bool = False, device: str = "cpu", seeds=(1, 10, 100), workers: int = 1
 ) -> dict:
@@ -363,11 +386,13 @@ def run_bench(
                 f"FLOP utilisation {r['flop_utilization']:.1%}"
             )
     sb3 = sb3_rate(200 if quick else 2000)
+    shared = shared_cores_warning(reference, threads)
     report = {
         "machine": machine(),
         "device": device,
         "matmul_reference_flops": reference[1],
         "matmul_reference_flops_by_threads": {str(threads[w]): v for w, v in reference.items()},
+        "cores_look_shared": shared is not None,
         "results": results,
         "gradient_step_only": step_only,
         "env_steps_per_s": env,
@@ -409,4 +434,6 @@ def run_bench(
             if k.startswith("aqrr_e100"):
                 print(f"{k}: {v:.1f}x")
         print(f"machine: {report['machine']}")
+    if shared is not None:
+        print(shared, file=sys.stderr)  # stderr: --json's stdout stays one JSON document
     return report

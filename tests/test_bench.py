@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from aqrr.bench import gradient_step_rate, learner_rate, matmul_profile, update_flops
+from aqrr.bench import gradient_step_rate, learner_rate, matmul_profile, shared_cores_warning, update_flops
 from aqrr.config import PRESETS, preset
 
 
@@ -95,3 +95,18 @@ def test_sb3_rate_leaves_no_log_folder(tmp_path, monkeypatch):
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     assert sb3_rate(50) > 0
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith("SB3-")] == []
+
+
+def test_shared_cores_warning_flags_a_reference_that_does_not_scale():
+    one_and_two = {1: 1, 2: 2}  # --threads 1: one thread, then one per worker
+    # The development VM's clean runs (1.76x) and its runs with the second core shared (1.30x).
+    assert shared_cores_warning({1: 25.2e9, 2: 44.4e9}, one_and_two) is None
+    warning = shared_cores_warning({1: 24.1e9, 2: 31.3e9}, one_and_two)
+    assert warning is not None and "1.30x" in warning and "2-worker" in warning
+    assert "\n" not in warning
+    # The boundary: 0.8 of the thread ratio passes, just under it warns.
+    assert shared_cores_warning({1: 10.0, 2: 16.0}, one_and_two) is None
+    assert shared_cores_warning({1: 10.0, 2: 15.9}, one_and_two) is not None
+    # Equal thread counts (torch's default threads split over the workers) say nothing about sharing.
+    assert shared_cores_warning({1: 10.0, 2: 5.0}, {1: 2, 2: 2}) is None
+    assert shared_cores_warning({1: 10.0}, {1: 1}) is None
