@@ -321,7 +321,7 @@ def run_bench(
     # The reference gets as many threads as the measured processes use together: train gives each of w
     # workers torch.get_num_threads() // w threads, at least one.
     threads = {w: w * max(1, torch.get_num_threads() // w) for w in counts}
-    reference = {w: matmul_reference(threads=threads[w]) for w in counts}
+    start = {w: matmul_reference(threads=threads[w]) for w in counts}
     results = []
     for name in ("ddqn", "aqrr"):
         for E in seeds:
@@ -365,7 +365,8 @@ def run_bench(
                 )
     env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000, repeats=5)
     # Measured again at the end, keeping the higher: a reference slowed by load would flatter the utilisation.
-    reference = {w: max(reference[w], matmul_reference(threads=threads[w])) for w in counts}
+    end = {w: matmul_reference(threads=threads[w]) for w in counts}
+    reference = {w: max(start[w], end[w]) for w in counts}
     for c in step_only:
         flops = update_flops(preset(c["preset"]), acting=False, cache_rows=c["target_cache_rows_per_update"])
         c["flop_utilization"] = c["gradient_steps_per_s"] * flops / reference[c["workers"]]
@@ -386,12 +387,17 @@ def run_bench(
                 f"FLOP utilisation {r['flop_utilization']:.1%}"
             )
     sb3 = sb3_rate(200 if quick else 2000)
-    shared = shared_cores_warning(reference, threads)
+    # Either measurement scaling poorly says the cores were shared for part of the run.
+    shared = shared_cores_warning(start, threads) or shared_cores_warning(end, threads)
     report = {
         "machine": machine(),
         "device": device,
         "matmul_reference_flops": reference[1],
         "matmul_reference_flops_by_threads": {str(threads[w]): v for w, v in reference.items()},
+        "matmul_reference_flops_at_start_and_end": {
+            when: {str(threads[w]): v for w, v in refs.items()}
+            for when, refs in (("start", start), ("end", end))
+        },
         "cores_look_shared": shared is not None,
         "results": results,
         "gradient_step_only": step_only,
