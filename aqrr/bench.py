@@ -299,9 +299,10 @@ def shared_cores_warning(reference: dict[int, float], threads: dict[int, int]) -
         ratio, expected = reference[w] / reference[lo], threads[w] / threads[lo]
         if expected > 1 and ratio < SHARED_CORES_SCALING * expected:
             return (
-                f"warning: the matmul reference ran only {ratio:.2f}x faster with {threads[w]} threads than "
-                f"with {threads[lo]}: the cores look shared with other work, so the {w}-worker figures "
-                "are unreliable and their FLOP utilisation reads high"
+                f"warning: with {threads[w]} threads the matmul reference ran {ratio:.2f}x as fast as with "
+                f"{threads[lo]} (below {SHARED_CORES_SCALING * expected:.2f}x): the cores "
+                f"look shared with other work, so the {w}-worker figures are unreliable and their FLOP "
+                "utilisation reads high"
             )
     return None
 

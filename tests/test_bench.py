@@ -102,7 +102,8 @@ def test_shared_cores_warning_flags_a_reference_that_does_not_scale():
     # The development VM's clean runs (1.76x) and its runs with the second core shared (1.30x).
     assert shared_cores_warning({1: 25.2e9, 2: 44.4e9}, one_and_two) is None
     warning = shared_cores_warning({1: 24.1e9, 2: 31.3e9}, one_and_two)
-    assert warning is not None and "1.30x" in warning and "2-worker" in warning
+    assert warning is not None and "1.30x as fast" in warning and "(below 1.60x)" in warning
+    assert "2-worker" in warning
     assert "\n" not in warning
     # The boundary: 0.8 of the thread ratio passes, just under it warns.
     assert shared_cores_warning({1: 10.0, 2: 16.0}, one_and_two) is None
