@@ -44,7 +44,7 @@ report:
 # `python -m aqrr.smoke` (make smoke) merges this over the values above in a temporary copy of the repo
 # and runs the same pipeline there. Nothing else reads it. Semantics stay those of the study (1000 steps
 # per episode): only the sizes shrink. One worker: starting a worker server costs a stage ~15 s on a slow
-# host (20 of its 43 s), which is most of CI's time over 14 stages; tests/test_notebooks.py runs the train
+# host (20 of its 43 s), about a fifth of CI's time over 14 stages; tests/test_notebooks.py runs the train
 # notebook with two workers instead.
 smoke:
   study: {seeds: 2, episodes: 3, workers: 1}

@@ -1,5 +1,6 @@
-"""Every notebook script is paired with an .ipynb in sync with it, and the pipeline passes only parameters
-that the notebook declares (papermill merely warns about unknown ones)."""
+"""Every notebook script is paired with an .ipynb in sync with it, the pipeline passes only parameters that
+the notebook declares (papermill merely warns about unknown ones), and the train notebook trains with worker
+processes forked from its kernel."""
 
 import json
 import os
