@@ -71,7 +71,7 @@ def test_train_notebook_trains_with_two_workers_from_its_kernel(tmp_path):
     nb = tmp_path / "train.ipynb"
     jupytext.write(jupytext.read(ROOT / "notebooks" / "train.py"), nb)
     bin_dir = Path(sys.executable).parent
-    env = dict(os.environ, TMPDIR=str(tmp), PATH=f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}")
+    env = dict(os.environ, TMPDIR=str(tmp))  # papermill by its path: its kernel runs this interpreter
     args = dict(scenario="fixed", variant="aqrr", seeds=2, episodes=1, threads=1, workers=2, out="run",
                 metrics="m.json", trace_seeds=1, trace_episodes=1)  # fmt: skip
     cmd = [str(bin_dir / "papermill"), "--no-progress-bar", str(nb), str(tmp_path / "out.ipynb")]
