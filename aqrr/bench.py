@@ -307,6 +307,28 @@ def shared_cores_warning(reference: dict[int, float], threads: dict[int, int]) -
     return None
 
 
+HOST_DRIFT_LIMIT = 0.8
+"""Below this ratio of the lower to the higher of a reference's start and end measurements, the host's speed
+changed during the run: 0.98 and 0.99 in a clean run on the development VM, 0.66 in the run of 18:32 on
+2026-12-17, whose host slowed by a third with both cores still scaling (docs/speed.md)."""
+
+
+def host_drift_warning(start: dict[int, float], end: dict[int, float], threads: dict[int, int]) -> str | None:
+    """A one-line warning when a matmul reference read less than HOST_DRIFT_LIMIT at one end of the run of
+    what it read at the other (`start`, `end` and `threads` keyed by worker count, as in run_bench), else
+    None. Then rows timed at different points of the run do not compare, nor do the ratios between them."""
+    for w in sorted(threads):
+        ratio = end[w] / start[w]
+        if min(ratio, 1 / ratio) < HOST_DRIFT_LIMIT:
+            return (
+                f"warning: with {threads[w]} thread{'s' * (threads[w] > 1)} the matmul reference ran "
+                f"{ratio:.2f}x as fast at the end of the run as at its start (outside "
+                f"{HOST_DRIFT_LIMIT:.2f}x to {1 / HOST_DRIFT_LIMIT:.2f}x): the host's speed changed during "
+                "the run, so its rows and the ratios between them are unreliable"
+            )
+    return None
+
+
 def run_bench(
     quick: bool = False, as_json: bool = False, device: str = "cpu", seeds=(1, 10, 100), workers: int = 1
 ) -> dict:
@@ -322,7 +344,9 @@ def run_bench(
     # The reference gets as many threads as the measured processes use together: train gives each of w
     # workers torch.get_num_threads() // w threads, at least one.
     threads = {w: w * max(1, torch.get_num_threads() // w) for w in counts}
-    start = {w: matmul_reference(threads=threads[w]) for w in counts}
+    # --quick: 40 calls per timing, not 200, about a second per reference instead of five (four of them).
+    ref_repeats = 40 if quick else 200
+    start = {w: matmul_reference(threads=threads[w], repeats=ref_repeats) for w in counts}
     results = []
     for name in ("ddqn", "aqrr"):
         for E in seeds:
@@ -334,7 +358,7 @@ def run_bench(
                     n,
                     device,
                     learning_starts=150 if quick else None,
-                    settle=50 if quick else 200,
+                    settle=20 if quick else 200,  # each settle step is paid twice: warm and timed runs
                     workers=w,
                     repeats=3 if E in (1, 100) and not quick else 1,  # the targets' rows: medians of three
                 )
@@ -366,7 +390,7 @@ def run_bench(
                 )
     env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000, repeats=5)
     # Measured again at the end, keeping the higher: a reference slowed by load would flatter the utilisation.
-    end = {w: matmul_reference(threads=threads[w]) for w in counts}
+    end = {w: matmul_reference(threads=threads[w], repeats=ref_repeats) for w in counts}
     reference = {w: max(start[w], end[w]) for w in counts}
     for c in step_only:
         flops = update_flops(preset(c["preset"]), acting=False, cache_rows=c["target_cache_rows_per_update"])
@@ -390,6 +414,7 @@ def run_bench(
     sb3 = sb3_rate(200 if quick else 2000)
     # Either measurement scaling poorly says the cores were shared for part of the run.
     shared = shared_cores_warning(start, threads) or shared_cores_warning(end, threads)
+    drift = host_drift_warning(start, end, threads)
     report = {
         "machine": machine(),
         "device": device,
@@ -400,6 +425,7 @@ def run_bench(
             for when, refs in (("start", start), ("end", end))
         },
         "cores_look_shared": shared is not None,
+        "host_speed_changed": drift is not None,
         "results": results,
         "gradient_step_only": step_only,
         "env_steps_per_s": env,
@@ -441,6 +467,7 @@ def run_bench(
             if k.startswith("aqrr_e100"):
                 print(f"{k}: {v:.1f}x")
         print(f"machine: {report['machine']}")
-    if shared is not None:
-        print(shared, file=sys.stderr)  # stderr: --json's stdout stays one JSON document
+    for warning in (shared, drift):
+        if warning is not None:
+            print(warning, file=sys.stderr)  # stderr: --json's stdout stays one JSON document
     return report

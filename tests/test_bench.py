@@ -1,13 +1,22 @@
 """The benchmark's FLOP count, by hand, and its timings running (the benchmark itself is a command, never a
 timed test)."""
 
+import json
 import math
 
 import numpy as np
 import pytest
 import torch
 
-from aqrr.bench import gradient_step_rate, learner_rate, matmul_profile, shared_cores_warning, update_flops
+from aqrr.bench import (
+    gradient_step_rate,
+    host_drift_warning,
+    learner_rate,
+    matmul_profile,
+    run_bench,
+    shared_cores_warning,
+    update_flops,
+)
 from aqrr.config import PRESETS, preset
 
 
@@ -111,3 +120,41 @@ def test_shared_cores_warning_flags_a_reference_that_does_not_scale():
     # Equal thread counts (torch's default threads split over the workers) say nothing about sharing.
     assert shared_cores_warning({1: 10.0, 2: 5.0}, {1: 2, 2: 2}) is None
     assert shared_cores_warning({1: 10.0}, {1: 1}) is None
+
+
+def test_host_drift_warning_flags_a_reference_that_changed_during_the_run():
+    one_and_two = {1: 1, 2: 2}
+    # A clean quick run on the development VM (0.98x and 0.99x), then the full run of 18:32 on 2026-12-17,
+    # whose host slowed by a third while two threads still scaled (so shared_cores_warning said nothing).
+    assert host_drift_warning({1: 26.1e9, 2: 49.2e9}, {1: 25.6e9, 2: 49.0e9}, one_and_two) is None
+    start, end = {1: 25.0e9, 2: 46.3e9}, {1: 16.4e9, 2: 30.5e9}
+    assert shared_cores_warning(start, one_and_two) is None and shared_cores_warning(end, one_and_two) is None
+    warning = host_drift_warning(start, end, one_and_two)
+    assert warning is not None and "with 1 thread the matmul reference ran 0.66x as fast" in warning
+    assert "(outside 0.80x to 1.25x)" in warning and "\n" not in warning
+    # Either direction, either thread count, and the boundary: 0.8 passes, just under it warns.
+    assert host_drift_warning({1: 10.0, 2: 20.0}, {1: 10.0, 2: 26.0}, one_and_two) is not None
+    assert host_drift_warning({1: 10.0, 2: 20.0}, {1: 8.0, 2: 25.0}, one_and_two) is None
+    assert host_drift_warning({1: 10.0, 2: 20.0}, {1: 7.9, 2: 20.0}, one_and_two) is not None
+    assert host_drift_warning({1: 10.0}, {1: 10.0}, {1: 1}) is None
+
+
+@pytest.mark.slow
+def test_bench_json_is_one_document_in_the_issues_shape(capsys):
+    # --quick at E = 1 only (no E = 100, so no gradient-step rows): references, both presets, env and SB3.
+    report = run_bench(quick=True, as_json=True, seeds=(1,), workers=1)
+    out, err = capsys.readouterr()
+    assert json.loads(out) == json.loads(
+        json.dumps(report)
+    )  # stdout is the JSON alone; warnings go to stderr
+    assert {"machine", "results", "sb3_env_steps_per_s"} <= report.keys()
+    assert [(r["preset"], r["seeds"], r["workers"]) for r in report["results"]] == [
+        ("ddqn", 1, 1),
+        ("aqrr", 1, 1),
+    ]
+    for r in report["results"]:
+        assert r["agent_updates_per_s"] > 0 and 0 < r["flop_utilization"] < 1
+    assert report["sb3_env_steps_per_s"] is None or report["sb3_env_steps_per_s"] > 0
+    assert report["gradient_step_only"] == []
+    for flag, text in (("cores_look_shared", "cores look shared"), ("host_speed_changed", "speed changed")):
+        assert report[flag] is (text in err)
