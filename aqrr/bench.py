@@ -112,7 +112,7 @@ def _timings(step, warm: int, repeats: int) -> list[float]:
     return times
 
 
-def learner_rate(
+def learner_timer(
     name: str,
     E: int,
     steps: int,
@@ -120,13 +120,11 @@ def learner_rate(
     learning_starts: int | None = None,
     settle: int = 200,
     workers: int = 1,
-    repeats: int = 1,
-) -> tuple[float, float, list[float]]:
-    """(agent-updates/s, target-cache net-rows per update, every repeat's agent-updates/s) of `train` for
-    preset `name` with E seeds, over `steps` lockstep steps after warm-up: two runs from the same start, one
-    `steps` longer; their difference is timed (runs are deterministic), so start-up and warm-up cancel. With
-    repeats > 1 the pair is timed that many times and the rate is the median (a shared host slows some
-    timings, never speeds one up; one pair alone read up to ±10% apart on this machine)."""
+):
+    """A function that times `train` once for preset `name` with E seeds, over `steps` lockstep steps after
+    warm-up, and returns (agent-updates/s, target-cache net-rows per update): two runs from the same start,
+    one `steps` longer; their difference is timed (runs are deterministic), so start-up and warm-up
+    cancel."""
     from aqrr.learner import train
 
     cfg = preset(name)
@@ -140,8 +138,8 @@ def learner_rate(
     # difference (by about 40% for a fresh process at E = 50). With workers it starts the worker server;
     # both timed runs then start fresh workers, whose start-up costs cancel.
     train(cfg, seeds, "fixed", device=device, progress=False, max_steps=20, workers=workers)
-    rates = []
-    for _ in range(repeats):
+
+    def time_once() -> tuple[float, float]:
         t = time.perf_counter()
         r_warm = train(cfg, seeds, "fixed", device=device, progress=False, max_steps=warm, workers=workers)
         t_warm = time.perf_counter() - t
@@ -151,9 +149,28 @@ def learner_rate(
         )
         t_all = time.perf_counter() - t
         updates = r_all.metrics["gradient_steps"] - r_warm.metrics["gradient_steps"]
-        rates.append(updates / max(t_all - t_warm, 1e-9))
-    cache_rows = r_all.metrics["target_cache_rows"] - r_warm.metrics["target_cache_rows"]
-    return statistics.median(rates), cache_rows / max(updates, 1), rates
+        cache_rows = r_all.metrics["target_cache_rows"] - r_warm.metrics["target_cache_rows"]
+        return updates / max(t_all - t_warm, 1e-9), cache_rows / max(updates, 1)
+
+    return time_once
+
+
+def learner_rate(
+    name: str,
+    E: int,
+    steps: int,
+    device: str = "cpu",
+    learning_starts: int | None = None,
+    settle: int = 200,
+    workers: int = 1,
+    repeats: int = 1,
+) -> tuple[float, float, list[float]]:
+    """(agent-updates/s, target-cache net-rows per update, every repeat's agent-updates/s) of one row: the
+    timing of `learner_timer` repeated `repeats` times, and the median (a shared host slows some timings,
+    never speeds one up; one timing alone read up to ±10% apart on this machine)."""
+    time_once = learner_timer(name, E, steps, device, learning_starts, settle, workers)
+    timings = [time_once() for _ in range(repeats)]
+    return statistics.median(r for r, _ in timings), timings[-1][1], [r for r, _ in timings]
 
 
 def _fixed_batch_learner(name: str, E: int, device: str, replay_fill: int):
@@ -251,6 +268,13 @@ def matmul_profile(name: str, E: int, steps: int, replay_fill: int = 1000) -> di
 
 def sb3_rate(steps: int) -> float | None:
     """SB3 DQN env-steps/s on the same env, net, batch and update frequency, single seed; None if absent."""
+    time_once = sb3_timer(steps)
+    return None if time_once is None else time_once()
+
+
+def sb3_timer(steps: int):
+    """A function that times `steps` more env-steps of one SB3 DQN (as in sb3_rate) and returns its
+    env-steps/s, or None if stable-baselines3 is absent."""
     try:
         import gymnasium as gym
         from stable_baselines3 import DQN
@@ -278,9 +302,13 @@ def sb3_rate(steps: int) -> float | None:
     # SB3's default logger makes an empty SB3-<time> folder in the temp dir at every learn(); log nowhere.
     model.set_logger(Logger(folder=None, output_formats=[]))
     model.learn(total_timesteps=cfg.learning_starts + 100)
-    t = time.perf_counter()
-    model.learn(total_timesteps=steps, reset_num_timesteps=False)
-    return steps / (time.perf_counter() - t)
+
+    def time_once() -> float:
+        t = time.perf_counter()
+        model.learn(total_timesteps=steps, reset_num_timesteps=False)
+        return steps / (time.perf_counter() - t)
+
+    return time_once
 
 
 SHARED_CORES_SCALING = 0.8
@@ -347,31 +375,47 @@ def run_bench(
     # --quick: 40 calls per timing, not 200, about a second per reference instead of five (four of them).
     ref_repeats = 40 if quick else 200
     start = {w: matmul_reference(threads=threads[w], repeats=ref_repeats) for w in counts}
-    results = []
+    # The targets' rows (E = 1 and 100) and SB3 are timed three times each, in interleaved rounds, and
+    # their medians kept: a host that slows down or speeds up during the run then moves the numerator and
+    # the denominator of each target's ratio alike. The other rows are timed once.
+    rounds = 1 if quick else 3
+    timers, timings = {}, {}  # both keyed by (preset, E, workers); timings in the results' order
     for name in ("ddqn", "aqrr"):
         for E in seeds:
             for w in sorted({min(w, E) for w in counts}):
-                n = steps.get(E, 200 if quick else 1000)
-                rate, cache_rows, rates = learner_rate(
+                timings[name, E, w] = []
+                timer = learner_timer(
                     name,
                     E,
-                    n,
+                    steps.get(E, 200 if quick else 1000),
                     device,
                     learning_starts=150 if quick else None,
                     settle=20 if quick else 200,  # each settle step is paid twice: warm and timed runs
                     workers=w,
-                    repeats=3 if E in (1, 100) and not quick else 1,  # the targets' rows: medians of three
                 )
-                results.append(
-                    {
-                        "preset": name,
-                        "seeds": E,
-                        "workers": w,
-                        "agent_updates_per_s": rate,
-                        "agent_updates_per_s_all": rates,
-                        "target_cache_rows_per_update": cache_rows,
-                    }
-                )
+                if E in (1, 100):
+                    timers[name, E, w] = timer
+                else:
+                    timings[name, E, w].append(timer())
+    time_sb3 = sb3_timer(200 if quick else 2000)
+    sb3_rates = []
+    for _ in range(rounds):
+        for key, timer in timers.items():
+            timings[key].append(timer())
+        if time_sb3 is not None:
+            sb3_rates.append(time_sb3())
+    results = []
+    for (name, E, w), runs in timings.items():
+        results.append(
+            {
+                "preset": name,
+                "seeds": E,
+                "workers": w,
+                "agent_updates_per_s": statistics.median(r for r, _ in runs),
+                "agent_updates_per_s_all": [r for r, _ in runs],
+                "target_cache_rows_per_update": runs[-1][1],
+            }
+        )
     # The gradient step alone, as a bound on the loop: with w processes, w × its rate on E / w seeds each
     # (two cores scaling perfectly).
     step_only = []
@@ -411,7 +455,7 @@ def run_bench(
                 f"{r['agent_updates_per_s']:12,.0f} agent-updates/s   "
                 f"FLOP utilisation {r['flop_utilization']:.1%}"
             )
-    sb3 = sb3_rate(200 if quick else 2000)
+    sb3 = statistics.median(sb3_rates) if sb3_rates else None
     # Either measurement scaling poorly says the cores were shared for part of the run.
     shared = shared_cores_warning(start, threads) or shared_cores_warning(end, threads)
     drift = host_drift_warning(start, end, threads)
@@ -430,6 +474,7 @@ def run_bench(
         "gradient_step_only": step_only,
         "env_steps_per_s": env,
         "sb3_env_steps_per_s": sb3,
+        "sb3_env_steps_per_s_all": sb3_rates,
     }
     by = {(r["preset"], r["seeds"], r["workers"]): r["agent_updates_per_s"] for r in results}
     step_by = {(c["preset"], c["workers"]): c["gradient_steps_per_s"] for c in step_only}

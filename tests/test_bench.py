@@ -155,6 +155,58 @@ def test_bench_json_is_one_document_in_the_issues_shape(capsys):
     for r in report["results"]:
         assert r["agent_updates_per_s"] > 0 and 0 < r["flop_utilization"] < 1
     assert report["sb3_env_steps_per_s"] is None or report["sb3_env_steps_per_s"] > 0
+    assert len(report["sb3_env_steps_per_s_all"]) == (report["sb3_env_steps_per_s"] is not None)  # one round
     assert report["gradient_step_only"] == []
     for flag, text in (("cores_look_shared", "cores look shared"), ("host_speed_changed", "speed changed")):
         assert report[flag] is (text in err)
+
+
+def test_bench_times_the_targets_rows_and_sb3_in_interleaved_rounds(monkeypatch):
+    # Fakes for every timing: each call is logged, and the k-th timing of a row reads k (SB3: 10 k).
+    import aqrr.bench as bench
+    import aqrr.envbench
+
+    log, counts = [], {}
+
+    def fake_learner_timer(name, E, steps, device, learning_starts, settle, workers):
+        log.append(("setup", name, E, workers))
+
+        def time_once():
+            counts[name, E, workers] = counts.get((name, E, workers), 0) + 1
+            log.append((name, E, workers))
+            return float(counts[name, E, workers]), 0.0
+
+        return time_once
+
+    def fake_sb3_timer(steps):
+        def time_once():
+            log.append("sb3")
+            return 10.0 * log.count("sb3")
+
+        return time_once
+
+    monkeypatch.setattr(bench, "learner_timer", fake_learner_timer)
+    monkeypatch.setattr(bench, "sb3_timer", fake_sb3_timer)
+    monkeypatch.setattr(bench, "matmul_reference", lambda threads, repeats: 1e9 * threads)
+    monkeypatch.setattr(aqrr.envbench, "benchmark_env", lambda **kw: {"env_steps_per_s": 1.0})
+    report = bench.run_bench(as_json=True, seeds=(1, 10), workers=2)
+    setups = [e for e in log if e[0] == "setup"]
+    assert setups == [("setup", p, E, w) for p in ("ddqn", "aqrr") for E, w in ((1, 1), (10, 1), (10, 2))]
+    # E = 10 is timed once, right after its setup; then three rounds of the E = 1 rows and SB3.
+    timed = [e for e in log if e[0] != "setup"]
+    assert timed == [("ddqn", 10, 1), ("ddqn", 10, 2), ("aqrr", 10, 1), ("aqrr", 10, 2)] + 3 * [
+        ("ddqn", 1, 1),
+        ("aqrr", 1, 1),
+        "sb3",
+    ]
+    rows = {(r["preset"], r["seeds"], r["workers"]): r for r in report["results"]}
+    assert list(rows) == [("ddqn", 1, 1), ("ddqn", 10, 1), ("ddqn", 10, 2)] + [
+        ("aqrr", 1, 1),
+        ("aqrr", 10, 1),
+        ("aqrr", 10, 2),
+    ]
+    assert rows["aqrr", 1, 1]["agent_updates_per_s_all"] == [1.0, 2.0, 3.0]
+    assert (
+        rows["aqrr", 1, 1]["agent_updates_per_s"] == 2.0 and rows["aqrr", 10, 2]["agent_updates_per_s"] == 1.0
+    )
+    assert report["sb3_env_steps_per_s_all"] == [10.0, 20.0, 30.0] and report["sb3_env_steps_per_s"] == 20.0
