@@ -155,24 +155,6 @@ def learner_timer(
     return time_once
 
 
-def learner_rate(
-    name: str,
-    E: int,
-    steps: int,
-    device: str = "cpu",
-    learning_starts: int | None = None,
-    settle: int = 200,
-    workers: int = 1,
-    repeats: int = 1,
-) -> tuple[float, float, list[float]]:
-    """(agent-updates/s, target-cache net-rows per update, every repeat's agent-updates/s) of one row: the
-    timing of `learner_timer` repeated `repeats` times, and the median (a shared host slows some timings,
-    never speeds one up; one timing alone read up to ±10% apart on this machine)."""
-    time_once = learner_timer(name, E, steps, device, learning_starts, settle, workers)
-    timings = [time_once() for _ in range(repeats)]
-    return statistics.median(r for r, _ in timings), timings[-1][1], [r for r, _ in timings]
-
-
 def _fixed_batch_learner(name: str, E: int, device: str, replay_fill: int):
     """A Learner for preset `name` with E seeds, all K snapshots in use and replay holding `replay_fill`
     transitions per seed (for the target cache's refresh to cover), and one fixed batch as sampling would
@@ -207,9 +189,9 @@ def gradient_step_rate(
 ) -> tuple[float, float]:
     """(gradient steps/s summed over seeds, target-cache net-rows per step) of `Learner.learn` alone for
     preset `name` with E seeds (target passes, loss, gradient, Adam, target sync and the cache's refresh at
-    a sync) on one fixed batch, with all K snapshots in use: what `learner_rate` would reach if the env,
+    a sync) on one fixed batch, with all K snapshots in use: what `learner_timer` would time if the env,
     acting, storing and replay sampling cost nothing. Replay holds `replay_fill` transitions per seed, for
-    the cache's refresh to cover: about what it holds during learner_rate's timed steps. The median of
+    the cache's refresh to cover: about what it holds during learner_timer's timed steps. The median of
     five timings of `steps` steps each."""
     learner, batch, active = _fixed_batch_learner(name, E, device, replay_fill)
     times = _timings(lambda: learner.learn(active, batch), warm=3, repeats=steps)
@@ -266,15 +248,9 @@ def matmul_profile(name: str, E: int, steps: int, replay_fill: int = 1000) -> di
     return {"bmm_s_per_step": bmm_s, "ops_s_per_step": all_s, "bmm_flops_per_step": flops}
 
 
-def sb3_rate(steps: int) -> float | None:
-    """SB3 DQN env-steps/s on the same env, net, batch and update frequency, single seed; None if absent."""
-    time_once = sb3_timer(steps)
-    return None if time_once is None else time_once()
-
-
 def sb3_timer(steps: int):
-    """A function that times `steps` more env-steps of one SB3 DQN (as in sb3_rate) and returns its
-    env-steps/s, or None if stable-baselines3 is absent."""
+    """A function that times `steps` more env-steps of one SB3 DQN, single seed, on the same env, net, batch
+    and update frequency, and returns its env-steps/s; None if stable-baselines3 is absent."""
     try:
         import gymnasium as gym
         from stable_baselines3 import DQN

@@ -11,7 +11,7 @@ import torch
 from aqrr.bench import (
     gradient_step_rate,
     host_drift_warning,
-    learner_rate,
+    learner_timer,
     matmul_profile,
     run_bench,
     shared_cores_warning,
@@ -87,22 +87,24 @@ def test_matmul_profile_counts_every_matmul_of_a_step_by_hand(capfd):
     assert "USDT" not in capfd.readouterr().err
 
 
-def test_learner_rate_is_the_median_of_its_repeats():
-    rate, _, rates = learner_rate("aqrr", 2, 30, learning_starts=40, settle=10, repeats=3)
-    assert len(rates) == 3 and all(r > 0 for r in rates)
-    assert rate == sorted(rates)[1]
+def test_learner_timer_times_the_same_deterministic_runs_again():
+    time_once = learner_timer("aqrr", 2, 30, learning_starts=40, settle=10)
+    timings = [time_once() for _ in range(3)]
+    assert all(rate > 0 for rate, _ in timings)
+    assert len({cache_rows for _, cache_rows in timings}) == 1  # the same runs each time, only timed anew
 
 
-def test_sb3_rate_leaves_no_log_folder(tmp_path, monkeypatch):
+def test_sb3_timer_leaves_no_log_folder(tmp_path, monkeypatch):
     """SB3's default logger makes an SB3-<time> folder in the temp dir at every learn(); ours, none."""
     pytest.importorskip("stable_baselines3")
     import tempfile
 
-    from aqrr.bench import sb3_rate
+    from aqrr.bench import sb3_timer
 
     monkeypatch.delenv("SB3_LOGDIR", raising=False)
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
-    assert sb3_rate(50) > 0
+    time_once = sb3_timer(50)
+    assert time_once() > 0 and time_once() > 0
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith("SB3-")] == []
 
 
