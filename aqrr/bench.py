@@ -462,6 +462,16 @@ def run_bench(
                 report[f"aqrr_e100{suffix}{kind}_over_e1"] = rate / e1
             if rate is not None and sb3:
                 report[f"aqrr_e100{suffix}{kind}_over_sb3"] = rate / sb3
+        # Each round's own ratios: its two rows (and SB3) were timed minutes apart, not a whole run apart,
+        # so their spread shows how far the host moved the medians' ratio.
+        e100_rounds = [r for r, _ in timings.get(("aqrr", 100, w), [])]
+        e1_rounds = [r for r, _ in timings.get(("aqrr", 1, 1), [])]
+        if e100_rounds and e1_rounds:
+            ratios = [a / b for a, b in zip(e100_rounds, e1_rounds, strict=True)]
+            report[f"aqrr_e100{suffix}_over_e1_by_round"] = ratios
+        if e100_rounds and sb3_rates:
+            ratios = [a / b for a, b in zip(e100_rounds, sb3_rates, strict=True)]
+            report[f"aqrr_e100{suffix}_over_sb3_by_round"] = ratios
     if as_json:
         print(json.dumps(report, indent=2))
     else:
@@ -486,7 +496,7 @@ def run_bench(
                 )
         for k, v in report.items():
             if k.startswith("aqrr_e100"):
-                print(f"{k}: {v:.1f}x")
+                print(f"{k}: {', '.join(f'{x:.1f}x' for x in v) if isinstance(v, list) else f'{v:.1f}x'}")
         print(f"machine: {report['machine']}")
     for warning in (shared, drift):
         if warning is not None:

@@ -163,8 +163,9 @@ def test_bench_json_is_one_document_in_the_issues_shape(capsys):
         assert report[flag] is (text in err)
 
 
-def test_bench_times_the_targets_rows_and_sb3_in_interleaved_rounds(monkeypatch):
-    # Fakes for every timing: each call is logged, and the k-th timing of a row reads k (SB3: 10 k).
+def _fake_timings(monkeypatch, rate):
+    """Replace every timing in aqrr.bench by a fake: each call is logged; the k-th timing of a row reads
+    rate(preset, E, workers, k), SB3's k-th reads 10 k."""
     import aqrr.bench as bench
     import aqrr.envbench
 
@@ -176,7 +177,7 @@ def test_bench_times_the_targets_rows_and_sb3_in_interleaved_rounds(monkeypatch)
         def time_once():
             counts[name, E, workers] = counts.get((name, E, workers), 0) + 1
             log.append((name, E, workers))
-            return float(counts[name, E, workers]), 0.0
+            return rate(name, E, workers, counts[name, E, workers]), 0.0
 
         return time_once
 
@@ -190,7 +191,17 @@ def test_bench_times_the_targets_rows_and_sb3_in_interleaved_rounds(monkeypatch)
     monkeypatch.setattr(bench, "learner_timer", fake_learner_timer)
     monkeypatch.setattr(bench, "sb3_timer", fake_sb3_timer)
     monkeypatch.setattr(bench, "matmul_reference", lambda threads, repeats: 1e9 * threads)
+    monkeypatch.setattr(bench, "gradient_step_rate", lambda name, E, steps, device: (1.0, 0.0))
+    profile = {"bmm_s_per_step": 1.0, "ops_s_per_step": 2.0, "bmm_flops_per_step": 1.0}
+    monkeypatch.setattr(bench, "matmul_profile", lambda name, E, steps: profile)
     monkeypatch.setattr(aqrr.envbench, "benchmark_env", lambda **kw: {"env_steps_per_s": 1.0})
+    return log
+
+
+def test_bench_times_the_targets_rows_and_sb3_in_interleaved_rounds(monkeypatch):
+    import aqrr.bench as bench
+
+    log = _fake_timings(monkeypatch, lambda name, E, workers, k: float(k))
     report = bench.run_bench(as_json=True, seeds=(1, 10), workers=2)
     setups = [e for e in log if e[0] == "setup"]
     assert setups == [("setup", p, E, w) for p in ("ddqn", "aqrr") for E, w in ((1, 1), (10, 1), (10, 2))]
@@ -212,3 +223,21 @@ def test_bench_times_the_targets_rows_and_sb3_in_interleaved_rounds(monkeypatch)
         rows["aqrr", 1, 1]["agent_updates_per_s"] == 2.0 and rows["aqrr", 10, 2]["agent_updates_per_s"] == 1.0
     )
     assert report["sb3_env_steps_per_s_all"] == [10.0, 20.0, 30.0] and report["sb3_env_steps_per_s"] == 20.0
+
+
+def test_bench_gives_each_rounds_own_ratios_beside_the_ratio_of_medians(monkeypatch, capsys):
+    import aqrr.bench as bench
+
+    # aqrr at E = 1 reads 1, 2, 4 in rounds 1-3; at E = 100, 300, 200, 100 (two workers: twice that).
+    def rate(name, E, workers, k):
+        return float(2 ** (k - 1)) if E == 1 else (400.0 - 100 * k) * workers
+
+    _fake_timings(monkeypatch, rate)
+    report = bench.run_bench(as_json=False, seeds=(1, 100), workers=2)
+    assert "aqrr_e100_workers2_over_e1_by_round: 600.0x, 200.0x, 50.0x\n" in capsys.readouterr().out
+    assert report["aqrr_e100_over_e1"] == 200 / 2  # medians' ratio
+    assert report["aqrr_e100_over_e1_by_round"] == [300 / 1, 200 / 2, 100 / 4]
+    assert report["aqrr_e100_workers2_over_e1_by_round"] == [600 / 1, 400 / 2, 200 / 4]
+    assert report["aqrr_e100_workers2_over_sb3_by_round"] == [600 / 10, 400 / 20, 200 / 30]
+    assert report["aqrr_e100_workers2_over_sb3"] == 400 / 20
+    assert "aqrr_e100_gradient_step_only_over_e1_by_round" not in report  # timed once, no rounds
