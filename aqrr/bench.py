@@ -454,7 +454,8 @@ def run_bench(
     }
     by = {(r["preset"], r["seeds"], r["workers"]): r["agent_updates_per_s"] for r in results}
     step_by = {(c["preset"], c["workers"]): c["gradient_steps_per_s"] for c in step_only}
-    e1 = by.get(("aqrr", 1, 1))
+    rounds_by = {(r["preset"], r["seeds"], r["workers"]): r["agent_updates_per_s_all"] for r in results}
+    e1, e1_rounds = by.get(("aqrr", 1, 1)), rounds_by.get(("aqrr", 1, 1))
     for w in counts:
         suffix = "" if w == 1 else f"_workers{w}"
         for kind, rate in (("", by.get(("aqrr", 100, w))), ("_gradient_step_only", step_by.get(("aqrr", w)))):
@@ -464,8 +465,7 @@ def run_bench(
                 report[f"aqrr_e100{suffix}{kind}_over_sb3"] = rate / sb3
         # Each round's own ratios: its two rows (and SB3) were timed minutes apart, not a whole run apart,
         # so their spread shows how far the host moved the medians' ratio.
-        e100_rounds = [r for r, _ in timings.get(("aqrr", 100, w), [])]
-        e1_rounds = [r for r, _ in timings.get(("aqrr", 1, 1), [])]
+        e100_rounds = rounds_by.get(("aqrr", 100, w))
         if e100_rounds and e1_rounds:
             ratios = [a / b for a, b in zip(e100_rounds, e1_rounds, strict=True)]
             report[f"aqrr_e100{suffix}_over_e1_by_round"] = ratios
