@@ -464,14 +464,14 @@ def run_bench(
             if rate is not None and sb3:
                 report[f"aqrr_e100{suffix}{kind}_over_sb3"] = rate / sb3
         # Each round's own ratios: its two rows (and SB3) were timed minutes apart, not a whole run apart,
-        # so their spread shows how far the host moved the medians' ratio.
+        # so their spread shows how far the host moved the medians' ratio. Their median keeps that pairing,
+        # which the medians' ratio loses when the two medians come from different rounds.
         e100_rounds = rounds_by.get(("aqrr", 100, w))
-        if e100_rounds and e1_rounds:
-            ratios = [a / b for a, b in zip(e100_rounds, e1_rounds, strict=True)]
-            report[f"aqrr_e100{suffix}_over_e1_by_round"] = ratios
-        if e100_rounds and sb3_rates:
-            ratios = [a / b for a, b in zip(e100_rounds, sb3_rates, strict=True)]
-            report[f"aqrr_e100{suffix}_over_sb3_by_round"] = ratios
+        for other, other_rounds in (("e1", e1_rounds), ("sb3", sb3_rates)):
+            if e100_rounds and other_rounds:
+                ratios = [a / b for a, b in zip(e100_rounds, other_rounds, strict=True)]
+                report[f"aqrr_e100{suffix}_over_{other}_by_round"] = ratios
+                report[f"aqrr_e100{suffix}_over_{other}_median_of_rounds"] = statistics.median(ratios)
     if as_json:
         print(json.dumps(report, indent=2))
     else:

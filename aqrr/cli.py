@@ -159,9 +159,9 @@ def build_parser() -> argparse.ArgumentParser:
         "what the loop would reach if those cost nothing. FLOPs are those actually done: with the target "
         "cache, the rows it evaluated, as the learner counted them. The rows at E = 1 and E = 100, which "
         "the targets compare, and SB3 are each the median of three timings, taken in three interleaved "
-        "rounds (one with --quick); each round's own ratios are given too. It warns on stderr when the "
-        "reference with more threads scales so poorly that the cores look shared, and when the reference "
-        "changed during the run.",
+        "rounds (one with --quick); each round's own ratios are given too, and their median. It warns on "
+        "stderr when the reference with more threads scales so poorly that the cores look shared, and when "
+        "the reference changed during the run.",
     )
     b.add_argument("--quick", action="store_true", help="fewer steps, one timing each: about a minute")
     b.add_argument("--json", action="store_true", help="print the results as JSON")

@@ -241,3 +241,20 @@ def test_bench_gives_each_rounds_own_ratios_beside_the_ratio_of_medians(monkeypa
     assert report["aqrr_e100_workers2_over_sb3_by_round"] == [600 / 10, 400 / 20, 200 / 30]
     assert report["aqrr_e100_workers2_over_sb3"] == 400 / 20
     assert "aqrr_e100_gradient_step_only_over_e1_by_round" not in report  # timed once, no rounds
+
+
+def test_bench_gives_the_median_of_the_rounds_ratios_which_keeps_each_rounds_pairing(monkeypatch):
+    import aqrr.bench as bench
+
+    # aqrr at E = 1 reads 1, 4, 2 in rounds 1-3 and at E = 100 300, 200, 100: the medians (2 and 200) come
+    # from different rounds, so the medians' ratio (100) is not the median of the rounds' ratios (50).
+    def rate(name, E, workers, k):
+        return float((1, 4, 2)[k - 1]) if E == 1 else (400.0 - 100 * k) * workers
+
+    _fake_timings(monkeypatch, rate)
+    report = bench.run_bench(as_json=True, seeds=(1, 100), workers=2)
+    assert report["aqrr_e100_over_e1"] == 100.0
+    assert report["aqrr_e100_over_e1_by_round"] == [300.0, 50.0, 50.0]
+    assert report["aqrr_e100_over_e1_median_of_rounds"] == 50.0
+    assert report["aqrr_e100_workers2_over_e1_median_of_rounds"] == 100.0  # [600, 100, 100]
+    assert report["aqrr_e100_workers2_over_sb3_median_of_rounds"] == 20.0  # [60, 20, 6.67]
