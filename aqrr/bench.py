@@ -495,8 +495,8 @@ def run_bench(
                     f"{c['matmul_flop_utilization']:.0%} of the matmul reference"
                 )
         for k, v in report.items():
-            if k.startswith("aqrr_e100"):
-                print(f"{k}: {', '.join(f'{x:.1f}x' for x in v) if isinstance(v, list) else f'{v:.1f}x'}")
+            if k.startswith("aqrr_e100"):  # two decimals: with one, 14.97x printed as 15.0x, the target met
+                print(f"{k}: {', '.join(f'{x:.2f}x' for x in v) if isinstance(v, list) else f'{v:.2f}x'}")
         print(f"machine: {report['machine']}")
     for warning in (shared, drift):
         if warning is not None:

@@ -234,7 +234,7 @@ def test_bench_gives_each_rounds_own_ratios_beside_the_ratio_of_medians(monkeypa
 
     _fake_timings(monkeypatch, rate)
     report = bench.run_bench(as_json=False, seeds=(1, 100), workers=2)
-    assert "aqrr_e100_workers2_over_e1_by_round: 600.0x, 200.0x, 50.0x\n" in capsys.readouterr().out
+    assert "aqrr_e100_workers2_over_e1_by_round: 600.00x, 200.00x, 50.00x\n" in capsys.readouterr().out
     assert report["aqrr_e100_over_e1"] == 200 / 2  # medians' ratio
     assert report["aqrr_e100_over_e1_by_round"] == [300 / 1, 200 / 2, 100 / 4]
     assert report["aqrr_e100_workers2_over_e1_by_round"] == [600 / 1, 400 / 2, 200 / 4]
