@@ -74,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads",
         type=_positive,
         default=None,
-        help="torch CPU threads (default: torch's; 1 is best on a shared 2-core box)",
+        help="torch CPU threads (default: torch's; 1 is best on a shared 2-core box). cartpole ignores it: "
+        "each of its workers runs one thread, as its documented results were measured",
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -119,7 +120,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a config field, e.g. --set gamma=0.9 (repeatable)",
     )
     t.add_argument(
-        "--trace-seeds", type=int, nargs="*", default=[0], help="seeds whose trajectories are kept"
+        "--trace-seeds",
+        type=int,
+        nargs="*",
+        default=[0],
+        help="seeds whose trajectories are kept (default 0)",
     )
     t.add_argument(
         "--trace-episodes",
@@ -160,8 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
         "cache, the rows it evaluated, as the learner counted them. The rows at E = 1 and E = 100, which "
         "the targets compare, and SB3 are each the median of three timings, taken in three interleaved "
         "rounds (one with --quick); each round's own ratios are given too, and their median. It warns on "
-        "stderr when the reference with more threads scales so poorly that the cores look shared, and when "
-        "the reference changed during the run.",
+        "stderr when the reference with more threads scales so poorly that the cores look shared (a check "
+        "that needs fewer threads per process than workers use together, as with `aqrr --threads 1 bench`), "
+        "and when the reference changed during the run.",
     )
     b.add_argument("--quick", action="store_true", help="fewer steps, one timing each: about a minute")
     b.add_argument("--json", action="store_true", help="print the results as JSON")
