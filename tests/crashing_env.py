@@ -1,6 +1,7 @@
-"""CartPole whose process dies (os._exit) at its second reset after being seeded with 0: a worker that crashes
-partway, for tests/test_training.py. Registered on import, so gymnasium's "crashing_env:CrashingCartPole-v0"
-loads it inside the worker process too."""
+"""CartPoles that fail at their second reset after being seeded with 0, for tests/test_training.py: one whose
+process dies (os._exit), a worker that crashes partway, and one that raises, a worker that fails partway.
+Registered on import, so gymnasium's "crashing_env:CrashingCartPole-v0" (and RaisingCartPole-v0) loads them
+inside the worker process too."""
 
 import os
 
@@ -19,4 +20,16 @@ class CrashingCartPole(CartPoleEnv):
         return super().reset(seed=seed, options=options)
 
 
+class RaisingCartPole(CartPoleEnv):
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self.fails = seed == 0
+            self.resets = 0
+        self.resets += 1
+        if self.fails and self.resets > 2:
+            raise RuntimeError("boom: seed 0's env failed")
+        return super().reset(seed=seed, options=options)
+
+
 gym.register("CrashingCartPole-v0", entry_point=CrashingCartPole, max_episode_steps=500)
+gym.register("RaisingCartPole-v0", entry_point=RaisingCartPole, max_episode_steps=500)

@@ -289,9 +289,11 @@ def test_vector_int_seed_means_seed_plus_index():
     np.testing.assert_array_equal(ia["map_seed"], ib["map_seed"])
     assert len(set(ia["map_seed"].tolist())) == 3
     # Unseeded resets continue each stream: different maps, same across the two envs.
+    first = ia["map_seed"].copy()
     oa, ia = a.reset()
     ob, ib = b.reset()
     np.testing.assert_array_equal(ia["map_seed"], ib["map_seed"])
+    assert not np.isin(ia["map_seed"], first).any()
 
 
 def test_forced_map_seeds():

@@ -183,6 +183,9 @@ def test_waypoints_clear_every_inflated_circle(seed):
 
 def test_fixed_map_waypoints_clear():
     length, w = g.shortest_path(FIXED_MAP.start, FIXED_MAP.goal, FIXED_MAP.obstacles, ROBOT_RADIUS)
+    assert math.isfinite(length)  # a failed search returns no waypoints, which would clear trivially
+    np.testing.assert_allclose(w[0], FIXED_MAP.start)
+    np.testing.assert_allclose(w[-1], FIXED_MAP.goal)
     _assert_clears(w, FIXED_MAP.obstacles, ROBOT_RADIUS)
 
 

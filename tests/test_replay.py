@@ -54,6 +54,48 @@ def test_n_step_returns_by_formula(n, length, end):
         assert b["discount"][row] == pytest.approx(expected_discount)
 
 
+def test_n_step_returns_survive_the_ring_wrapping_around():
+    """Episodes of two seeds (terminated and truncated ends) through the stager into a ring of 5 slots that
+    wraps several times: the ring holds each seed's last 5 transitions, each with the n-step return,
+    next state and discount of the formula."""
+    gamma, n, cap = 0.5, 3, 5
+    episodes = {
+        0: [(4, "terminated"), (3, "truncated"), (6, "terminated")],
+        1: [(7, "truncated"), (2, "terminated")],
+    }
+    stager, ring = EpisodeStager(2, 10, 1, n, gamma, "off"), Ring(2, cap, 1)
+    expected = {0: [], 1: []}
+    for e, eps in episodes.items():
+        mask = np.arange(2) == e
+        for k, (length, end) in enumerate(eps):
+            rewards = [3.0**t + k for t in range(length)]
+            for t in range(length):
+                last = t == length - 1
+                obs, nxt = np.full((2, 1), 100.0 * k + t), np.full((2, 1), 100.0 * k + t + 1)
+                term = mask & (last and end == "terminated")
+                stager.push(
+                    mask, obs, np.zeros(2, np.int64), np.full(2, rewards[t]), nxt, term, np.zeros(2, bool)
+                )
+                ring.add(*stager.release(mask & last))
+            for t in range(length):
+                m = min(n, length - t)
+                discount = 0.0 if (t + m == length and end == "terminated") else gamma**m
+                R = sum(gamma**j * rewards[t + j] for j in range(m))
+                expected[e].append((100.0 * k + t, R, 100.0 * k + t + m, discount))
+    assert ring.size.tolist() == [cap, cap]
+    for e in (0, 1):
+        slots = (ring.ptr[e] - cap + np.arange(cap)) % cap  # oldest to newest
+        got = zip(
+            ring.data["obs"][e, slots, 0].tolist(),
+            ring.data["reward"][e, slots].tolist(),
+            ring.data["next_obs"][e, slots, 0].tolist(),
+            ring.data["discount"][e, slots].tolist(),
+            strict=True,
+        )
+        for g, x in zip(got, sorted(expected[e])[-cap:], strict=True):
+            assert g == pytest.approx(x)
+
+
 def test_without_redistribution_transitions_enter_after_n_minus_1_steps():
     stager = EpisodeStager(1, 10, 1, 3, 0.9, "off")
     counts = []

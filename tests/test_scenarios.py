@@ -74,7 +74,8 @@ def test_random_headings_and_positions_vary():
     headings = np.array([m.heading for m in maps])
     assert headings.min() < -2 and headings.max() > 2
     counts = {len(m.obstacles) for m in maps}
-    assert counts == {5, 6, 7}
+    lo, hi = sc.N_OBSTACLES
+    assert counts == set(range(lo, hi + 1))
 
 
 def test_fixed_map():

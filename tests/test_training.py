@@ -3,8 +3,10 @@
 import collections
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -100,6 +102,49 @@ def test_resume_after_a_kill_is_identical(tmp_path, name):
     for key in m_full:
         if "wall_time" not in key:
             assert m_full[key] == m_cut[key], key
+
+
+_KILLABLE_RUN = """
+import sys
+import torch
+torch.set_num_threads(1)
+from aqrr.config import preset
+from aqrr.learner import train
+cfg = preset("aqrr").replace(episodes=20, checkpoint_every=2, **{small!r})
+train(cfg, [0, 1, 2], scenario="random", out=sys.argv[1], progress=False, resume=sys.argv[2] == "1")
+"""
+
+
+def test_resume_after_sigkill_between_checkpoints_is_identical(tmp_path):
+    """A real kill, at a moment the run does not choose (possibly mid-write of a checkpoint), then --resume:
+    the outputs equal an uninterrupted run's. Every run is a fresh process with one thread."""
+    script = _KILLABLE_RUN.format(small=SMALL)
+
+    def run(out: Path, resume: bool) -> None:
+        subprocess.run([sys.executable, "-c", script, str(out), str(int(resume))], check=True, timeout=300)
+
+    run(tmp_path / "full", False)
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-c", script, str(cut), "0"])
+    try:
+        while not (cut / "checkpoint.pt").exists():
+            assert proc.poll() is None, "the run ended before its first checkpoint"
+            time.sleep(0.01)
+        time.sleep(0.3)  # into the episodes after the first checkpoint
+        proc.kill()
+    finally:
+        proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (cut / "metrics.json").exists(), "the run finished before it was killed"
+    run(cut, True)
+    full_ep, cut_ep = (pd.read_parquet(d / "episodes.parquet") for d in (tmp_path / "full", cut))
+    assert len(full_ep) == 60 and _no_wall(full_ep).equals(_no_wall(cut_ep))
+    w_full, w_cut = (torch.load(d / "weights.pt", weights_only=False) for d in (tmp_path / "full", cut))
+    assert all(torch.equal(p, q) for p, q in zip(w_full["params"], w_cut["params"], strict=True))
+    m_full, m_cut = (json.loads((d / "metrics.json").read_text()) for d in (tmp_path / "full", cut))
+    assert {k: v for k, v in m_full.items() if "wall_time" not in k} == {
+        k: v for k, v in m_cut.items() if "wall_time" not in k
+    }
 
 
 def test_resume_refuses_a_different_config(tmp_path):
@@ -246,6 +291,25 @@ def test_a_failing_worker_fails_the_run_with_its_error(tmp_path):
         train(cfg, [0, 1], progress=False, workers=0)
 
 
+def test_a_worker_that_raises_stops_the_healthy_one_and_fails_the_run_with_its_error():
+    """Worker 0's env raises partway; worker 1 has 100,000 episodes to go: the run must fail at once with
+    worker 0's error, not wait for worker 1 (the timeout would catch that)."""
+    code = (
+        "from aqrr.config import preset\n"
+        "from aqrr.learner import train\n"
+        "try:\n"
+        "    train(preset('ddqn').replace(episodes=100_000), [0, 1],"
+        " env_id='crashing_env:RaisingCartPole-v0', progress=False, workers=2)\n"
+        "except RuntimeError as e:\n"
+        "    print(str(e).splitlines()[0], '|', str(e).strip().splitlines()[-1])\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert out.stdout.strip() == "a training worker failed: | RuntimeError: boom: seed 0's env failed", (
+        out.stderr
+    )
+
+
 def test_a_failing_worker_leaves_no_leaked_semaphore_behind():
     """When one worker diverges the other is terminated; Python's resource tracker used to warn at exit of
     the semaphore tqdm had made in it."""
@@ -327,7 +391,8 @@ def test_evaluate_cli_writes_null_for_an_undefined_ratio(tmp_path, capsys):
     assert main(["evaluate", str(tmp_path / "run"), "--out", str(tmp_path / "t.csv")]) == 0
     summary = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
     ratio = pd.read_csv(tmp_path / "t.csv")["optimality_ratio"].median()
-    assert (summary["median_optimality_ratio"] is None) == bool(np.isnan(ratio))
+    assert np.isnan(ratio)  # the untrained seed fails, so there is no ratio to take the median of
+    assert summary["median_optimality_ratio"] is None
 
 
 def test_a_rejected_resume_with_workers_leaves_the_run_as_it_was(tmp_path):
@@ -343,9 +408,11 @@ def test_a_fresh_run_replaces_the_checkpoints_an_earlier_run_left(tmp_path):
     cfg = preset("ddqn").replace(episodes=1, **SMALL)
     train(cfg, [0, 1], out=tmp_path, progress=False, workers=2)
     assert (tmp_path / "shards").exists()
-    train(cfg, [0, 1], out=tmp_path, progress=False)  # fresh, one worker: the shards are stale
+    fresh = train(cfg, [0, 1], out=tmp_path, progress=False)  # fresh, one worker: the shards are stale
     assert not (tmp_path / "shards").exists()
-    train(cfg, [0, 1], out=tmp_path, progress=False, resume=True)  # resumes this run, with one worker
+    resumed = train(cfg, [0, 1], out=tmp_path, progress=False, resume=True)  # this run's, with one worker
+    assert _no_wall(resumed.episodes).equals(_no_wall(fresh.episodes))
+    assert all(torch.equal(p, q) for p, q in zip(fresh.weights, resumed.weights, strict=True))
 
 
 def test_stop_worker_server_stops_both_helpers_and_workers_start_again():
