@@ -119,13 +119,13 @@ COLORS = {
 }
 
 
-def plot_learning_curves(ax, runs: dict, seed: int = 0):
+def plot_learning_curves(ax, runs: dict, seed: int = 0, n_resamples: int = 2000):
     """Return per episode: mean over seeds with a 95% bootstrap band, one line per variant (Figs. 6/9)."""
     from aqrr import stats
 
     for v, episodes in runs.items():
         wide = episodes.pivot(index="seed", columns="episode", values="return").to_numpy()
-        mean, low, high = stats.mean_band(wide, seed=seed)
+        mean, low, high = stats.mean_band(wide, seed=seed, n_resamples=n_resamples)
         x = np.arange(wide.shape[1])
         ax.plot(x, mean, color=COLORS.get(v), label=LABELS.get(v, v), lw=1.3)
         ax.fill_between(x, low, high, color=COLORS.get(v), alpha=0.2, lw=0)

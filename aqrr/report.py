@@ -35,6 +35,8 @@ SCENARIOS = ("fixed", "random")
 VARIANTS = ("ddqn", "ms_ddqn", "ecms_ddqn", "avg_only", "redist_only", "prio_only", "aqrr")
 PAPER_VARIANTS = ("ddqn", "ms_ddqn", "ecms_ddqn", "aqrr")
 ABLATION = ("ddqn", "avg_only", "redist_only", "prio_only", "aqrr")
+# The % improvements over DDQN in reward per step as the paper's text states them (§4.2, after Tables 2 and
+# 3). They are not what its tables give (`paper_pct_from_tables` in `improvement`); the report shows both.
 PAPER_IMPROVEMENT = {
     "fixed": {"ms_ddqn": 5.38, "ecms_ddqn": 6.45, "aqrr": 11.43},
     "random": {"ms_ddqn": 3.50, "ecms_ddqn": 5.59, "aqrr": 8.33},
@@ -195,8 +197,10 @@ def _fmt_row(r) -> str:
     return f"{r['ours']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}]"
 
 
-def improvement(study, opt: Options) -> pd.DataFrame:
-    """% improvement over DDQN in average reward per step: ours (ratio of means, with CI), the paper's."""
+def improvement(study, opt: Options, paper: pd.DataFrame | None = None) -> pd.DataFrame:
+    """% improvement over DDQN in average reward per step: ours (ratio of means, with CI), the paper's as
+    its text states it, and as its own Tables 2 and 3 give it."""
+    paper = paper_tables() if paper is None else paper
     cache = _train_cache(study, opt)
     rows = []
     for s in SCENARIOS:
@@ -218,6 +222,12 @@ def improvement(study, opt: Options) -> pd.DataFrame:
                     "ci_low": est.low,
                     "ci_high": est.high,
                     "paper_pct": PAPER_IMPROVEMENT[s][v],
+                    "paper_pct_from_tables": 100
+                    * (
+                        _paper(paper, s, "average_reward_per_step", v)
+                        / _paper(paper, s, "average_reward_per_step", "ddqn")
+                        - 1
+                    ),
                 }
             )
     return pd.DataFrame(rows)
@@ -232,6 +242,8 @@ def ablation(study, opt: Options) -> pd.DataFrame:
     rows = []
     for v in ABLATION:
         for s in (*SCENARIOS, "both"):
+            if s == "both" and v == "ddqn":  # its only pooled figure would be P against itself
+                continue
             scen = SCENARIOS if s == "both" else (s,)
             have = [x for x in scen if (x, v) in cache]
             if not have:
@@ -243,28 +255,31 @@ def ablation(study, opt: Options) -> pd.DataFrame:
                 row["average_time_s"] = time_per_training(study[(s, v)])
                 for m in ("average_return", "average_steps", "average_reward_per_step"):
                     row[m] = stats.mean_ci(pt[m], **opt.boot)
-            row["iqm_reward_per_step"] = stats.iqm_ci(rps, **opt.boot)
+            # Pooled over both scenarios the IQM would mix two scales (reward per step is higher on random
+            # maps); P(better than DDQN) is computed per scenario and averaged, so it pools fairly.
+            row["iqm_reward_per_step"] = stats.NAN if s == "both" else stats.iqm_ci(rps, **opt.boot)
             pairs = [
                 (cache[(x, v)]["average_reward_per_step"], cache[(x, "ddqn")]["average_reward_per_step"])
                 for x in have
                 if (x, "ddqn") in cache
             ]
-            row["p_better_than_ddqn"] = stats.prob_improvement_ci(pairs, **opt.boot) if pairs else stats.NAN
+            better = pairs and v != "ddqn"  # against itself it is 1/2 by construction
+            row["p_better_than_ddqn"] = stats.prob_improvement_ci(pairs, **opt.boot) if better else stats.NAN
             rows.append(row)
     return pd.DataFrame(rows)
 
 
 def greedy_evaluation(study, opt: Options) -> pd.DataFrame:
     """Success and collision rates (per-training rates, CI over trainings) and the optimality ratio
-    path length / exact shortest path over successful episodes: median and IQM with a bootstrap CI stratified
-    by evaluation map (each map is a stratum; its seeds are resampled within it)."""
+    path length / exact shortest path over successful episodes: median and IQM of all of them, with a
+    bootstrap CI that resamples trainings (each with its episodes on every map), as every other interval."""
     rows = []
     for (s, v), run in study.items():
         if run.eval is None:
             continue
         t = run.eval
         per_seed = t.groupby("seed")[["success", "collision"]].mean()
-        strata = [g["optimality_ratio"].to_numpy() for _, g in t.groupby("map_seed")]
+        by_training = [g["optimality_ratio"].to_numpy() for _, g in t.groupby("seed")]
         rows.append(
             {
                 "scenario": s,
@@ -273,8 +288,8 @@ def greedy_evaluation(study, opt: Options) -> pd.DataFrame:
                 "episodes": len(t),
                 "success_rate": stats.mean_ci(per_seed["success"], **opt.boot),
                 "collision_rate": stats.mean_ci(per_seed["collision"], **opt.boot),
-                "ratio_median": stats.median_ci(strata, **opt.boot),
-                "ratio_iqm": stats.iqm_ci(strata, **opt.boot),
+                "ratio_median": stats.cluster_ci(by_training, np.median, **opt.boot),
+                "ratio_iqm": stats.cluster_ci(by_training, stats.iqm, **opt.boot),
             }
         )
     df = pd.DataFrame(rows)
@@ -339,24 +354,28 @@ def to_markdown(df: pd.DataFrame, digits: int = 3) -> str:
 
 
 VERDICTS = {
-    "supported": "our estimate points the paper's way and its 95% CI excludes no effect",
-    "not significant": "our estimate points the paper's way, but its 95% CI does not exclude no effect",
-    "not supported": "our estimate points the other way, or the paper's figure lies outside our 95% CI",
+    "supported": "our means point the paper's way and every 95% CI excludes no effect",
+    "not significant": "our means point the paper's way, but not every 95% CI excludes no effect",
+    "not supported": "some mean of ours points the other way (no CI excluding it), or the paper's figure "
+    "lies outside our 95% CI",
+    "contradicted": "some mean of ours points the other way and its 95% CI excludes no effect",
     "inconclusive": "our 95% CI contains the paper's figure, but also no effect at all",
 }
 
 
 def _verdict(target: pd.Series, others: dict[str, pd.Series], higher: bool, opt: Options) -> tuple[str, str]:
-    """'supported' when target beats every other with P(better) CI above 1/2; 'not significant' when its mean
-    is the best but not every P is significant; otherwise 'not supported'."""
+    """The paper's way is target's mean beating every other's. 'supported' when it does and every
+    P(better) has its CI above 1/2; 'not significant' when it does but not every P's CI is; 'contradicted'
+    when some other beats it with that P's CI below 1/2; otherwise 'not supported'."""
     sign = 1 if higher else -1
     ps = {v: stats.prob_improvement_ci([(sign * target, sign * o)], **opt.boot) for v, o in others.items()}
     means = {v: o.mean() for v, o in others.items()}
     best = all(sign * target.mean() > sign * m for m in means.values())
     evidence = ", ".join(f"P(better than {LABELS[v]}) = {p}" for v, p in ps.items())
-    if best and all(p.low > 0.5 for p in ps.values()):
-        return "supported", evidence
-    return ("not significant" if best else "not supported"), evidence
+    if best:
+        return ("supported" if all(p.low > 0.5 for p in ps.values()) else "not significant"), evidence
+    beaten = [v for v, m in means.items() if sign * target.mean() < sign * m]
+    return ("contradicted" if any(ps[v].high < 0.5 for v in beaten) else "not supported"), evidence
 
 
 def claims(
@@ -398,15 +417,21 @@ def claims(
                 continue
             ci = f"{r.ours_pct:.2f}% [{r.ci_low:.2f}, {r.ci_high:.2f}]"
             inside = bool(r.ci_low <= r.paper_pct <= r.ci_high)
-            add(
-                f"{s}: {LABELS[r.variant]} improves reward per step over DDQN",
-                "supported" if r.ci_low > 0 else ("not significant" if r.ours_pct > 0 else "not supported"),
-                f"ours {ci}",
-            )
+            if r.ci_low > 0:
+                verdict = "supported"
+            elif r.ours_pct > 0:
+                verdict = "not significant"
+            else:
+                verdict = "contradicted" if r.ci_high < 0 else "not supported"
+            add(f"{s}: {LABELS[r.variant]} improves reward per step over DDQN", verdict, f"ours {ci}")
+            where = "inside" if inside else ("below" if r.paper_pct < r.ci_low else "above")
+            tables_where = "inside" if r.ci_low <= r.paper_pct_from_tables <= r.ci_high else "outside"
             add(
                 f"{s}: {LABELS[r.variant]} improves it by about {r.paper_pct:.2f}% (the paper's figure)",
                 ("supported" if r.ci_low > 0 else "inconclusive") if inside else "not supported",
-                f"the paper's {r.paper_pct:.2f}% is {'inside' if inside else 'outside'} our 95% CI {ci}",
+                f"the paper's {r.paper_pct:.2f}% is {where} our 95% CI {ci}"
+                + ("" if inside else f" (ours {'larger' if where == 'below' else 'smaller'})")
+                + f"; its Tables 2/3 give {r.paper_pct_from_tables:.2f}%, {tables_where} it",
             )
         verdict, ev = _verdict(
             cache[(s, "aqrr")]["return_std"], {v: cache[(s, v)]["return_std"] for v in others}, False, opt
@@ -448,6 +473,41 @@ def claims(
     return pd.DataFrame(out, columns=["claim", "verdict", "evidence"])
 
 
+def summary(tables: dict[str, pd.DataFrame], abl: pd.DataFrame) -> list[str]:
+    """Where our numbers and the paper's part, as Markdown bullets computed from Tables 2/3 and the
+    ablation (the report opens with them)."""
+    lines = []
+    for m in ("average_return", "average_steps", "average_reward_per_step"):
+        rows = pd.concat([t[t.metric == m] for t in tables.values()]).dropna(
+            subset=["ours", "ci_low", "paper"]
+        )
+        if not len(rows):
+            continue
+        below, above = int((rows.paper < rows.ci_low).sum()), int((rows.paper > rows.ci_high).sum())
+        diff = 100 * (rows.ours / rows.paper - 1)
+        lines.append(
+            f"- {METRIC_LABELS[m].capitalize()}: the paper's value lies outside our 95% CI in "
+            f"{below + above} of {len(rows)} columns of Tables 2 and 3 (ours higher in {below}, lower in "
+            f"{above}); ours differs from the paper's by {diff.min():+.0f}% to {diff.max():+.0f}%."
+        )
+    singles = ("avg_only", "redist_only", "prio_only")
+    for s in SCENARIOS:
+        sub = abl[abl.scenario == s].set_index("variant")
+        if "aqrr" not in sub.index or not any(v in sub.index for v in singles):
+            continue
+        rps = sub["average_reward_per_step"]
+        best = max((v for v in singles if v in sub.index), key=lambda v: rps[v].value)
+        worse = [v for v in singles if v in sub.index and sub.loc[v, "p_better_than_ddqn"].value < 0.5]
+        below = ", ".join(f"{LABELS[v]} {sub.loc[v, 'p_better_than_ddqn']}" for v in worse)
+        lines.append(
+            f"- {s}, ablation: the best single switch by mean reward per step is {LABELS[best]}, "
+            f"{rps[best]}, against {rps['aqrr']} for AQRR-DDQN with all three"
+            + (f"; P(better than DDQN) is below 1/2 for {below}" if worse else "")
+            + "."
+        )
+    return lines
+
+
 def paper_consistency(paper: pd.DataFrame | None = None) -> str:
     """Whether the paper's reward per step equals its return / steps: evidence that its 'average steps' is
     taken over the same last-10 episodes as the return (the text names only return and reward per step)."""
@@ -456,8 +516,10 @@ def paper_consistency(paper: pd.DataFrame | None = None) -> str:
     ratio = w["average_return"] / w["average_steps"]
     err = (ratio - w["average_reward_per_step"]).abs()
     return (
-        f"In the paper's tables, average return / average steps matches the printed reward per step to "
-        f"within {err.max():.4f} in all {len(err)} columns (the printed values have 3 decimals)."
+        f"In the paper's tables, average return / average steps is within {err.max():.4f} of the printed "
+        f"reward per step in all {len(err)} columns (median {err.median():.4f}), close though not exact: "
+        "the printed values have 3 decimals, and Formula 15's mean of per-episode ratios need not equal "
+        "the ratio of the means."
     )
 
 
@@ -611,7 +673,7 @@ def write_report(
         s: table(f"table{2 if s == 'fixed' else 3}_{s}", tables[s], paper_comparison_markdown(tables[s]))
         for s in SCENARIOS
     }
-    imp = improvement(study, opt)
+    imp = improvement(study, opt, paper)
     md_imp = table("improvement_over_ddqn", imp)
     abl = ablation(study, opt)
     md_abl = table("ablation", abl)
@@ -626,7 +688,7 @@ def write_report(
             runs = {v: study[(s, v)].episodes for v in vs if (s, v) in study}
             if runs:
                 fig, ax = plt.subplots(figsize=(7, 4))
-                plot_learning_curves(ax, runs, seed=opt.seed)
+                plot_learning_curves(ax, runs, seed=opt.seed, n_resamples=opt.n_resamples)
                 ax.set_title(f"{s} scenario: return per episode, mean and 95% CI over seeds", fontsize=9)
                 fig.tight_layout()
                 figs[f"{name}_{s}"] = figure(f"{name}_{s}", fig)
@@ -650,7 +712,21 @@ def write_report(
     )
     machine = machine_info()  # the report stage runs on the machine the train stages ran on
     readme = _readme(
-        study, opt, md_tables, md_imp, md_abl, md_ev, md_cl, cl, figs, md_tm, tm, machine, html, paper
+        study,
+        opt,
+        md_tables,
+        md_imp,
+        md_abl,
+        md_ev,
+        md_cl,
+        cl,
+        figs,
+        md_tm,
+        tm,
+        machine,
+        html,
+        paper,
+        summary(tables, abl),
     )
     path = out / "README.md"
     path.write_text(readme)
@@ -671,8 +747,10 @@ def _span(tm: pd.DataFrame) -> str:
 
 
 def _readme(
-    study, opt, md_tables, md_imp, md_abl, md_ev, md_cl, cl, figs, md_tm, tm, machine, html, paper
+    study, opt, md_tables, md_imp, md_abl, md_ev, md_cl, cl, figs, md_tm, tm, machine, html, paper, gist
 ) -> str:
+    from aqrr.env import GOAL_RADIUS
+
     any_run = next(iter(study.values()))
     seeds = int(any_run.episodes["seed"].nunique())
     episodes = int(any_run.episodes.groupby("seed").size().max())
@@ -688,13 +766,21 @@ def _readme(
         "the unit "
         f"of resampling is one training (seed). Metric definitions and choices: `docs/study.md`.",
         "",
+        "## Where ours and the paper's part",
+        "",
+        *gist,
+        "- The paper's claims, checked one by one (section 6): "
+        + ", ".join(f"{counts.get(v, 0)} {v}" for v in VERDICTS)
+        + f" of {len(cl)}.",
+        "",
         "## 1. Tables 2 and 3 beside the paper",
         "",
         f"Return, steps and reward per step: mean over the last {opt.last} episodes of each training, then "
         "mean over trainings. **Average time** is what we measured: the wall time of the whole batch of "
-        "trainings (all seeds train at once, batched) divided by the number of trainings. It is a single "
-        "measurement, so it has no CI, and it is not comparable in absolute terms with the paper's "
-        "(an RTX 3060 laptop training one seed at a time).",
+        "trainings (a variant's seeds train together, batched, split over the worker processes of "
+        "section 5) divided by the number of trainings. It is a single measurement, so it has no CI, and "
+        "it is not comparable in absolute terms with the paper's (an i5-8300H laptop with an RTX 3060; "
+        "how it scheduled its trainings the paper does not say).",
         "",
         "### Table 2: fixed scenario",
         "",
@@ -706,19 +792,20 @@ def _readme(
         "",
         "### Improvement over DDQN in average reward per step (%)",
         "",
-        "Ours is 100 x (mean of the variant / mean of DDQN - 1), with a bootstrap CI resampling both.",
+        "Ours is 100 x (mean of the variant / mean of DDQN - 1), with a bootstrap CI resampling both. "
+        "`paper pct` is the figure the paper's text states; `paper pct from tables` is what its own "
+        "Tables 2 and 3 give, which differs.",
         "",
         md_imp,
         "",
         "## 2. Ablation: AQRR's three switches one at a time",
         "",
-        "`avg only` = averaged target (K=5), `redistribution only` = Formula 8/9 rewards, "
-        "`prioritized only` = "
+        "`avg_only` = averaged target (K=5), `redist_only` = Formula 8/9 rewards, `prio_only` = "
         "reward-prioritized selection; `aqrr` has all three. IQM = interquartile mean of the per-training "
-        "reward per step; `both` pools the two scenarios with a bootstrap stratified by scenario. "
-        "P(better than DDQN) = probability that a random training of the variant has a higher reward "
-        "per step "
-        "than a random DDQN training (ties count 1/2); for `both`, the mean over scenarios.",
+        "reward per step. P(better than DDQN) = probability that a random training of the variant has a "
+        "higher reward per step than a random DDQN training (ties count 1/2); n/a for DDQN itself. The "
+        "`both` rows give only that P, the mean over the two scenarios with a bootstrap stratified by "
+        "scenario: an IQM pooled over them would mix two scales.",
         "",
         md_abl,
         "",
@@ -729,8 +816,10 @@ def _readme(
         + " (random: held-out map seeds 2^31 + i, disjoint from every training map and the same for every "
         "variant). Success and collision rates: per training, then mean over trainings. "
         "Optimality ratio: path "
-        "length / exact shortest path (clearance = the robot radius) over successful episodes; "
-        "median and IQM with a bootstrap stratified by map.",
+        "length / exact shortest path (clearance = the robot radius) over successful episodes; median "
+        "and IQM over all of them, with a bootstrap that resamples trainings. The shortest path runs to "
+        f"the goal's centre, while an episode succeeds within {GOAL_RADIUS} m of it, so a ratio can fall "
+        "slightly below 1.",
         "",
         md_ev,
         "",
@@ -767,7 +856,8 @@ def _readme(
         f"after the other).{_span(tm)} Stage wall time is papermill's duration of the executed notebook "
         "(kernel start included); train/eval/recording are measured inside it.",
         "",
-        f"Machine: {machine.get('cpu')}, {machine.get('cores')} cores, {machine.get('platform')}, Python "
+        "Machine (the one the report stage ran on; `dvc repro` runs every stage on one): "
+        f"{machine.get('cpu')}, {machine.get('cores')} cores, {machine.get('platform')}, Python "
         f"{machine.get('python')}, torch {machine.get('torch')} (MKL_CBWR={machine.get('mkl_cbwr')}); "
         "torch threads in the train stages: "
         f"{_train_parameter(study, 'threads')} (the `threads` parameter; 0 = torch's default), worker "
@@ -790,7 +880,8 @@ def _readme(
         "- Intervals: percentile bootstrap over trainings; the paper reports point values only.",
         "- Figures 7 and 10 show training seed 0 (chosen before running), never a selected best seed.",
         "- MS-DDQN uses n = 3 step returns, ECMS-DDQN's pool share rule and the epsilon schedule are our "
-        "assumptions (learner issue); the environment's reward and sensing follow §4.1 (environment issue).",
+        "assumptions (`docs/learner.md`); the environment's reward and sensing follow §4.1 "
+        "(`docs/environment.md`).",
         "- Formula 9 double-counts the future: r'_t = r_t + sum_k gamma^k r_{t+k} is already a discounted "
         "return, and the target adds gamma Q(s', a') on top, so every future reward enters the target twice. "
         "We implement it literally (`redistribution: paper`), as the paper's results rest on it.",
@@ -801,7 +892,9 @@ def _readme(
         "",
         "Verdicts are computed from the numbers above: "
         + "; ".join(f"**{v}**: {why}" for v, why in VERDICTS.items())
-        + ". 'Better' is P(better) > 1/2 for the per-training comparisons and > 0 for an improvement.",
+        + ". 'The paper's way' compares our means; the CIs are those of P(better) against 1/2 for the "
+        "per-training comparisons and of the improvement against 0. The time rows rest on one measurement "
+        "per variant (no CI), so their verdicts say only which measured time was shortest.",
         "",
         md_cl,
         "",

@@ -6,8 +6,9 @@ rliable would cover the same ground but ignores its seed and does not import bes
 Conventions:
 - CIs are percentile bootstrap intervals (95% by default). BCa is undefined when every value is equal
   (a success rate of 1.0 over all seeds is common here); percentile intervals stay defined.
-- "Stratified" means every stratum (a scenario, or an evaluation map) is resampled on its own and the
-  statistic is computed on the pooled resample, as in Agarwal et al. (2021).
+- "Stratified" means every stratum (a scenario) is resampled on its own and the statistic is computed on
+  the pooled resample, as in Agarwal et al. (2021). "Clustered" (`cluster_ci`) means whole groups of
+  dependent observations (a training's episodes on many maps) are resampled, not the observations.
 - NaN values are dropped before anything is computed (an optimality ratio is NaN for a failed episode).
 """
 
@@ -136,6 +137,45 @@ def iqm_ci(strata: Sequence, **kw) -> Estimate:
 def median_ci(strata: Sequence, **kw) -> Estimate:
     """Median of the pooled strata with a stratified bootstrap CI."""
     return bootstrap_ci(list(strata), _median, **kw)
+
+
+def cluster_ci(
+    groups: Sequence,
+    statistic: Callable[[np.ndarray], float],
+    *,
+    confidence: float = CONFIDENCE,
+    n_resamples: int = N_RESAMPLES,
+    seed: int = 0,
+) -> Estimate:
+    """``statistic`` of the pooled groups with a percentile bootstrap CI that resamples whole groups.
+
+    For observations that come in dependent groups, e.g. one training's greedy episodes on every evaluation
+    map: resampling the episodes one by one would treat a training's hundred episodes as a hundred
+    independent draws and give too narrow an interval. Here the unit of resampling is the group (the
+    training), as for every other interval in the report. ``statistic`` takes one 1-D array. Empty groups
+    (after dropping NaN) are left out; with fewer than two left the result is NaN.
+    """
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    clean = [g for g in (_clean(g) for g in groups) if g.size]
+    if len(clean) < 2:
+        return NAN
+
+    def stat(picked):  # one resample of group indices (scipy calls it once per resample)
+        return statistic(np.concatenate([clean[int(k)] for k in picked]))
+
+    res = _scipy_stats().bootstrap(
+        (np.arange(len(clean)),),
+        stat,
+        n_resamples=n_resamples,
+        vectorized=False,
+        confidence_level=confidence,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    )
+    value = float(statistic(np.concatenate(clean)))
+    n = int(sum(g.size for g in clean))
+    return Estimate(value, float(res.confidence_interval.low), float(res.confidence_interval.high), n)
 
 
 def prob_improvement(x, y) -> float:

@@ -83,9 +83,19 @@ def test_claims_follow_the_numbers():
     assert better["fixed: AQRR-DDQN improves reward per step over DDQN"] == "supported"
     # 1/5 higher reward per step is a 20% improvement: the paper's 11.43% is outside our CI.
     assert better["fixed: AQRR-DDQN improves it by about 11.43% (the paper's figure)"] == "not supported"
+    evidence = report.claims(_study(aqrr_gain=1.0), opt).set_index("claim")["evidence"]
+    # The paper's own Table 2 gives 0.105 / 0.093 - 1 = 12.90%, not its text's 11.43%.
+    assert evidence["fixed: AQRR-DDQN improves it by about 11.43% (the paper's figure)"].endswith(
+        "(ours larger); its Tables 2/3 give 12.90%, outside it"
+    )
+    # Clearly worse: the other way, significantly.
     worse = report.claims(_study(aqrr_gain=-1.0), opt).set_index("claim")["verdict"]
-    assert worse["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "not supported"
-    assert worse["random: AQRR-DDQN improves reward per step over DDQN"] == "not supported"
+    assert worse["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "contradicted"
+    assert worse["random: AQRR-DDQN improves reward per step over DDQN"] == "contradicted"
+    # A hair worse, within the noise: the other way, but not significantly.
+    tie = report.claims(_study(aqrr_gain=-0.0005), opt).set_index("claim")["verdict"]
+    assert tie["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "not supported"
+    assert tie["fixed: AQRR-DDQN improves reward per step over DDQN"] == "not supported"
 
 
 def test_ablation_and_improvement_tables():
@@ -96,4 +106,26 @@ def test_ablation_and_improvement_tables():
     assert imp.loc[("fixed", "ms_ddqn"), "paper_pct"] == 5.38
     abl = report.ablation(study, opt).set_index(["scenario", "variant"])
     assert abl.loc[("both", "aqrr"), "p_better_than_ddqn"].value == 1.0
-    assert abl.loc[("fixed", "ddqn"), "p_better_than_ddqn"].value == pytest.approx(0.5)
+    assert np.isnan(abl.loc[("fixed", "ddqn"), "p_better_than_ddqn"].value)  # not against itself
+    assert np.isnan(abl.loc[("both", "aqrr"), "iqm_reward_per_step"].value)  # two scales: not pooled
+    assert abl.loc[("fixed", "aqrr"), "iqm_reward_per_step"].value == pytest.approx(0.12, abs=1e-3)
+    assert imp.loc[("fixed", "aqrr"), "paper_pct_from_tables"] == pytest.approx(100 * (0.105 / 0.093 - 1))
+    assert imp.loc[("random", "ms_ddqn"), "paper_pct_from_tables"] == pytest.approx(100 * (0.148 / 0.143 - 1))
+
+
+def test_summary_says_where_ours_and_the_papers_part():
+    opt = report.Options(n_resamples=300)
+    study = _study(aqrr_gain=1.0)
+    tables = {s: report.paper_comparison(study, s, opt) for s in report.SCENARIOS}
+    lines = report.summary(tables, report.ablation(study, opt))
+    # Every return of ours is 5 (+1 for AQRR) per 10-episode mean against the paper's 8.85 to 9.52: all 8
+    # paper values lie above our CIs. Steps: ours 50 against the paper's 60.63 to 94.66, all above too.
+    assert lines[0].startswith("- Average return: the paper's value lies outside our 95% CI in 8 of 8")
+    assert "(ours higher in 0, lower in 8)" in lines[0]
+    assert "(ours higher in 0, lower in 8)" in lines[1]
+    # Reward per step: ours 0.1 (0.12 for AQRR) against the paper's 0.093 to 0.156; 0.1 is above the fixed
+    # map's 0.093 to 0.099 and below the random maps' 0.143 to 0.151; AQRR's 0.12 is above 0.105 and below
+    # 0.156.
+    assert "(ours higher in 4, lower in 4)" in lines[2]
+    # Ablation: the single switches equal DDQN here; AQRR is the best.
+    assert lines[3].startswith("- fixed, ablation: the best single switch by mean reward per step is")

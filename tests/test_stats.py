@@ -37,14 +37,31 @@ def test_iqm_known_array():
 
 
 def test_iqm_ci_is_stratified():
-    # Two strata at very different levels: a stratified resample always keeps 50/50 of each, so the pooled
-    # IQM stays near the middle; the CI is narrow compared with the gap.
-    rng = np.random.default_rng(1)
-    lo, hi = rng.normal(0, 1, 100), rng.normal(10, 1, 100)
-    est = stats.iqm_ci([lo, hi])
-    assert est.value == pytest.approx(stats.iqm(np.concatenate([lo, hi])))
-    assert est.low <= est.value <= est.high
-    assert est.n == 200
+    # A stratum of 100 zeros and one of 100 tens: a stratified resample is always the same multiset, whose
+    # IQM (the middle 100 values: 50 zeros, 50 tens) is exactly 5, so the CI collapses onto it. Resampling
+    # the 200 values as one pool would move the split between zeros and tens, and the IQM with it.
+    est = stats.iqm_ci([np.zeros(100), np.full(100, 10.0)])
+    assert (est.value, est.low, est.high, est.n) == (5.0, 5.0, 5.0, 200)
+    pooled = stats.iqm_ci([np.r_[np.zeros(100), np.full(100, 10.0)]])
+    assert pooled.value == 5.0 and pooled.high - pooled.low > 1.0
+
+
+def test_cluster_ci_resamples_whole_groups():
+    # Two trainings, each with three identical episodes: a resample of trainings is both copies of the
+    # first (median 0, probability 1/4), both of the second (median 1, 1/4) or one of each (median 1/2), so
+    # the 95% percentile interval is [0, 1]. Resampling the six episodes one by one would give a narrower one.
+    est = stats.cluster_ci([np.zeros(3), np.ones(3)], np.median)
+    assert (est.value, est.low, est.high, est.n) == (0.5, 0.0, 1.0, 6)
+    # Groups that share an offset: the clustered interval is wider than the per-episode one.
+    rng = np.random.default_rng(5)
+    groups = [rng.normal(0, 0.1, 50) + rng.normal(0, 1) for _ in range(30)]
+    clustered, by_episode = stats.cluster_ci(groups, np.median), stats.median_ci([np.concatenate(groups)])
+    assert clustered.value == by_episode.value
+    assert clustered.high - clustered.low > 3 * (by_episode.high - by_episode.low)
+    # NaN dropped, empty groups left out; a single group cannot be resampled.
+    est = stats.cluster_ci([np.array([np.nan]), np.array([1.0, 2.0]), np.array([3.0])], stats.iqm)
+    assert est.n == 3 and est.value == stats.iqm([1.0, 2.0, 3.0])
+    assert np.isnan(stats.cluster_ci([np.array([1.0, 2.0]), np.array([np.nan])], np.median).value)
 
 
 def test_mean_ci_contains_mean_and_shrinks_with_n():
@@ -79,6 +96,14 @@ def test_constant_data_and_nans():
 def test_ratio_ci():
     est = stats.ratio_ci([2.0, 2.0, 2.0], [1.0, 1.0, 1.0])
     assert (est.value, est.low, est.high) == (2.0, 2.0, 2.0)
+    rng = np.random.default_rng(6)
+    x, y = rng.normal(3, 0.3, 200), rng.normal(2, 0.2, 200)
+    est = stats.ratio_ci(x, y)
+    assert est.value == pytest.approx(x.mean() / y.mean())
+    assert est.low < est.value < est.high
+    # Delta method: sd of the ratio ≈ 1.5 * sqrt((0.1)^2 + (0.1)^2) / sqrt(200) = 0.015, so the 95% CI is
+    # about 0.059 wide.
+    assert est.high - est.low == pytest.approx(2 * 1.96 * 1.5 * np.sqrt(0.02 / 200), rel=0.2)
 
 
 def test_mean_band():
