@@ -291,23 +291,31 @@ def test_a_failing_worker_fails_the_run_with_its_error(tmp_path):
         train(cfg, [0, 1], progress=False, workers=0)
 
 
-def test_a_worker_that_raises_stops_the_healthy_one_and_fails_the_run_with_its_error():
-    """Worker 0's env raises partway; worker 1 has 100,000 episodes to go: the run must fail at once with
-    worker 0's error, not wait for worker 1 (the timeout would catch that)."""
+def _two_workers_on_a_failing_env(env_id: str, timeout: int) -> subprocess.CompletedProcess:
+    """Seeds 0 and 1 of `ddqn` with 100,000 episodes each on one of tests/crashing_env.py's envs, in a fresh
+    process with two workers; its stdout is the RuntimeError's message."""
     code = (
         "from aqrr.config import preset\n"
         "from aqrr.learner import train\n"
         "try:\n"
         "    train(preset('ddqn').replace(episodes=100_000), [0, 1],"
-        " env_id='crashing_env:RaisingCartPole-v0', progress=False, workers=2)\n"
+        f" env_id='crashing_env:{env_id}', progress=False, workers=2)\n"
         "except RuntimeError as e:\n"
-        "    print(str(e).splitlines()[0], '|', str(e).strip().splitlines()[-1])\n"
+        "    print(e)\n"
     )
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
-    assert out.stdout.strip() == "a training worker failed: | RuntimeError: boom: seed 0's env failed", (
-        out.stderr
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout, env=env
     )
+
+
+def test_a_worker_that_raises_stops_the_healthy_one_and_fails_the_run_with_its_error():
+    """Worker 0's env raises partway; worker 1 has 100,000 episodes to go: the run must fail at once with
+    worker 0's error, not wait for worker 1 (the timeout would catch that)."""
+    out = _two_workers_on_a_failing_env("RaisingCartPole-v0", timeout=300)
+    lines = out.stdout.strip().splitlines()
+    assert lines[0] == "a training worker failed:", out.stderr
+    assert lines[-1] == "RuntimeError: boom: seed 0's env failed", out.stderr
 
 
 def test_a_failing_worker_leaves_no_leaked_semaphore_behind():
@@ -333,17 +341,7 @@ def test_a_dead_worker_fails_the_run_at_once():
     naming the dead worker, without waiting for worker 1 (the subprocess's timeout guards against a hang):
     the other worker's progress messages used to keep the parent from ever checking, and it was not
     stopped."""
-    code = (
-        "from aqrr.config import preset\n"
-        "from aqrr.learner import train\n"
-        "try:\n"
-        "    train(preset('ddqn').replace(episodes=100_000), [0, 1],"
-        " env_id='crashing_env:CrashingCartPole-v0', progress=False, workers=2)\n"
-        "except RuntimeError as e:\n"
-        "    print(e)\n"
-    )
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    out = _two_workers_on_a_failing_env("CrashingCartPole-v0", timeout=120)
     assert out.stdout.strip() == "training worker(s) [0] died (exit code 3)", out.stderr
     assert "leaked" not in out.stderr, out.stderr
 
