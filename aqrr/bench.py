@@ -333,6 +333,62 @@ def host_drift_warning(start: dict[int, float], end: dict[int, float], threads: 
     return None
 
 
+TARGETS = (("over_e1", 15.0), ("over_sb3", 15.0), ("flop_utilization", 0.40))
+"""Issue 3's targets for `aqrr` at E = 100: at least 15x its own E = 1 loop, at least 15x SB3 DQN single-seed,
+at least 40% FLOP utilisation."""
+
+
+def target_verdicts(report: dict, workers: int, quick: bool = False) -> list[dict]:
+    """Each of TARGETS read off a finished `report` for `aqrr` at E = 100 with `workers` processes: the value
+    (the medians' ratio, or the row's FLOP utilisation), for the ratios also the median of the rounds' ratios,
+    and whether each reaches the threshold (None where it was not measured, e.g. SB3 not installed). A --quick
+    run, or one with `cores_look_shared` or `host_speed_changed` set, is marked not `counted`: the first is a
+    sanity check, not a measurement, and the others' rows do not compare."""
+    suffix = "" if workers == 1 else f"_workers{workers}"
+    row = next(
+        (r for r in report["results"] if (r["preset"], r["seeds"], r["workers"]) == ("aqrr", 100, workers)),
+        None,
+    )
+    counted = not (quick or report["cores_look_shared"] or report["host_speed_changed"])
+    verdicts = []
+    for name, at_least in TARGETS:
+        if name == "flop_utilization":
+            value, of_rounds = (row["flop_utilization"] if row else None), None
+        else:
+            value = report.get(f"aqrr_e100{suffix}_{name}")
+            of_rounds = report.get(f"aqrr_e100{suffix}_{name}_median_of_rounds")
+        verdicts.append(
+            {
+                "target": name,
+                "workers": workers,
+                "at_least": at_least,
+                "value": value,
+                "met": None if value is None else value >= at_least,
+                "median_of_rounds": of_rounds,
+                "met_by_median_of_rounds": None if of_rounds is None else of_rounds >= at_least,
+                "counted": counted,
+            }
+        )
+    return verdicts
+
+
+def _verdict_line(v: dict) -> str:
+    if v["target"] == "flop_utilization":
+        what, fmt = f">= {v['at_least']:.0%} FLOP utilisation", "{:.1%}"
+    else:
+        other = "its own E = 1 loop" if v["target"] == "over_e1" else "SB3 DQN single-seed"
+        what, fmt = f">= {v['at_least']:g}x {other}", "{:.2f}x"
+    if v["value"] is None:
+        return f"  {what}: not measured"
+    text = f"  {what}: {fmt.format(v['value'])} {'met' if v['met'] else 'MISSED'}"
+    if v["median_of_rounds"] is not None:
+        text += (
+            f"; by the rounds' median {fmt.format(v['median_of_rounds'])} "
+            f"{'met' if v['met_by_median_of_rounds'] else 'MISSED'}"
+        )
+    return text
+
+
 def run_bench(
     quick: bool = False, as_json: bool = False, device: str = "cpu", seeds=(1, 10, 100), workers: int = 1
 ) -> dict:
@@ -472,6 +528,8 @@ def run_bench(
                 ratios = [a / b for a, b in zip(e100_rounds, other_rounds, strict=True)]
                 report[f"aqrr_e100{suffix}_over_{other}_by_round"] = ratios
                 report[f"aqrr_e100{suffix}_over_{other}_median_of_rounds"] = statistics.median(ratios)
+    if 100 in seeds:
+        report["targets"] = target_verdicts(report, max(counts), quick)
     if as_json:
         print(json.dumps(report, indent=2))
     else:
@@ -497,6 +555,15 @@ def run_bench(
         for k, v in report.items():
             if k.startswith("aqrr_e100"):  # two decimals: with one, 14.97x printed as 15.0x, the target met
                 print(f"{k}: {', '.join(f'{x:.2f}x' for x in v) if isinstance(v, list) else f'{v:.2f}x'}")
+        if "targets" in report:
+            w = max(counts)
+            print(f"issue 3's targets, aqrr at E = 100 with {w} worker{'s' * (w > 1)}:")
+            for v in report["targets"]:
+                print(_verdict_line(v))
+            if quick:
+                print("  (not to be counted: --quick is a sanity check, not a measurement)")
+            elif not report["targets"][0]["counted"]:
+                print("  (not to be counted: see the warning below)")
         print(f"machine: {report['machine']}")
     for warning in (shared, drift):
         if warning is not None:

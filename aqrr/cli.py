@@ -167,7 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
         "rounds (one with --quick); each round's own ratios are given too, and their median. It warns on "
         "stderr when the reference with more threads scales so poorly that the cores look shared (a check "
         "that needs fewer threads per process than workers use together, as with `aqrr --threads 1 bench`), "
-        "and when the reference changed during the run.",
+        "and when the reference changed during the run. With E = 100 measured, it ends with issue 3's "
+        "targets for aqrr at E = 100 with the most workers (>= 15x its own E = 1 loop, >= 15x SB3, >= 40% "
+        "FLOP utilisation), met or missed, by the medians and by the rounds' median; a --quick run or one "
+        "that warned is marked not to be counted.",
     )
     b.add_argument("--quick", action="store_true", help="fewer steps, one timing each: about a minute")
     b.add_argument("--json", action="store_true", help="print the results as JSON")

@@ -15,6 +15,7 @@ from aqrr.bench import (
     matmul_profile,
     run_bench,
     shared_cores_warning,
+    target_verdicts,
     update_flops,
 )
 from aqrr.config import PRESETS, preset
@@ -258,3 +259,80 @@ def test_bench_gives_the_median_of_the_rounds_ratios_which_keeps_each_rounds_pai
     assert report["aqrr_e100_over_e1_median_of_rounds"] == 50.0
     assert report["aqrr_e100_workers2_over_e1_median_of_rounds"] == 100.0  # [600, 100, 100]
     assert report["aqrr_e100_workers2_over_sb3_median_of_rounds"] == 20.0  # [60, 20, 6.67]
+
+
+def _report_for_targets(**flags):
+    rows = [
+        {"preset": "aqrr", "seeds": 100, "workers": 1, "flop_utilization": 0.45},
+        {"preset": "aqrr", "seeds": 100, "workers": 2, "flop_utilization": 0.39},
+        {"preset": "ddqn", "seeds": 100, "workers": 2, "flop_utilization": 0.50},
+    ]
+    report = {"results": rows, "cores_look_shared": False, "host_speed_changed": False}
+    report |= {
+        "aqrr_e100_workers2_over_e1": 15.2,
+        "aqrr_e100_workers2_over_e1_median_of_rounds": 14.9,
+        "aqrr_e100_workers2_over_sb3": 19.0,
+        "aqrr_e100_workers2_over_sb3_median_of_rounds": 19.4,
+        "aqrr_e100_over_e1": 9.0,  # one process: no SB3 ratio, no rounds
+    }
+    return report | flags
+
+
+def test_target_verdicts_read_each_target_off_the_report_for_the_workers_asked():
+    v = {t["target"]: t for t in target_verdicts(_report_for_targets(), 2)}
+    assert list(v) == ["over_e1", "over_sb3", "flop_utilization"]
+    assert (v["over_e1"]["value"], v["over_e1"]["met"]) == (15.2, True)
+    assert (v["over_e1"]["median_of_rounds"], v["over_e1"]["met_by_median_of_rounds"]) == (14.9, False)
+    assert v["over_sb3"]["met"] is True and v["over_sb3"]["met_by_median_of_rounds"] is True
+    # aqrr's own two-worker row, not ddqn's nor the one-process one.
+    assert (v["flop_utilization"]["value"], v["flop_utilization"]["met"]) == (0.39, False)
+    assert v["flop_utilization"]["met_by_median_of_rounds"] is None
+    assert all(t["counted"] and t["workers"] == 2 for t in v.values())
+
+    one = {t["target"]: t for t in target_verdicts(_report_for_targets(), 1)}
+    assert (one["over_e1"]["value"], one["over_e1"]["met"], one["over_e1"]["median_of_rounds"]) == (
+        9.0,
+        False,
+        None,
+    )
+    assert one["over_sb3"]["value"] is None and one["over_sb3"]["met"] is None  # SB3 not measured
+    assert (one["flop_utilization"]["value"], one["flop_utilization"]["met"]) == (0.45, True)
+
+
+@pytest.mark.parametrize(
+    "flags, quick", [({"host_speed_changed": True}, False), ({"cores_look_shared": True}, False), ({}, True)]
+)
+def test_target_verdicts_are_not_counted_for_a_quick_or_warned_run(flags, quick):
+    verdicts = target_verdicts(_report_for_targets(**flags), 2, quick)
+    assert not any(t["counted"] for t in verdicts)
+    assert [t["met"] for t in verdicts] == [True, True, False]  # still read, only not counted
+
+
+def test_bench_ends_with_the_targets_met_or_missed_by_the_medians_and_the_rounds_median(monkeypatch, capsys):
+    import aqrr.bench as bench
+
+    # aqrr at E = 1 reads 1, 2, 4 in rounds 1-3, at E = 100 with two workers 14, 30, 40: the medians' ratio is
+    # 30 / 2 = 15, met, and the rounds' ratios 14, 15, 10 have median 14, missed. SB3 reads 10, 20, 30.
+    def rate(name, E, workers, k):
+        return float((1, 2, 4)[k - 1]) if E == 1 else float((14, 30, 40)[k - 1])
+
+    _fake_timings(monkeypatch, rate)
+    report = bench.run_bench(as_json=False, seeds=(1, 100), workers=2)
+    out = capsys.readouterr().out
+    v = {t["target"]: t for t in report["targets"]}
+    assert (v["over_e1"]["value"], v["over_e1"]["median_of_rounds"]) == (15.0, 14.0)
+    assert v["over_e1"]["met"] is True and v["over_e1"]["met_by_median_of_rounds"] is False
+    assert v["over_sb3"]["value"] == 1.5 and v["over_sb3"]["met"] is False
+    rows = {(r["preset"], r["seeds"], r["workers"]): r for r in report["results"]}
+    assert v["flop_utilization"]["value"] == rows["aqrr", 100, 2]["flop_utilization"]
+    assert "issue 3's targets, aqrr at E = 100 with 2 workers:\n" in out
+    assert "  >= 15x its own E = 1 loop: 15.00x met; by the rounds' median 14.00x MISSED\n" in out
+    assert "  >= 15x SB3 DQN single-seed: 1.50x MISSED" in out
+    assert "not to be counted" not in out
+
+
+def test_bench_without_e100_has_no_targets(monkeypatch):
+    import aqrr.bench as bench
+
+    _fake_timings(monkeypatch, lambda name, E, workers, k: 1.0)
+    assert "targets" not in bench.run_bench(as_json=True, seeds=(1, 10), workers=2)
