@@ -269,17 +269,32 @@ def ablation(study, opt: Options) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def goal_disc_ratio(t: pd.DataFrame) -> pd.Series:
+    """Path length / shortest path to the goal disc (the centre within GOAL_RADIUS of the goal, where an
+    episode succeeds), for successful episodes; NaN otherwise. That shortest path is the one to the goal's
+    centre less GOAL_RADIUS: the disc is free of obstacles (every goal keeps more than GOAL_RADIUS plus the
+    robot's radius to every obstacle edge and wall, tested), so the straight last GOAL_RADIUS into the centre
+    is always free, and no path reaches the disc sooner. Unlike the optimality ratio to the centre, which the
+    issue asks for, it cannot fall below 1."""
+    from aqrr.env import GOAL_RADIUS
+
+    ratio = t["path_length"] / (t["shortest_path"] - GOAL_RADIUS)
+    return ratio.where(t["success"].astype(bool))
+
+
 def greedy_evaluation(study, opt: Options) -> pd.DataFrame:
-    """Success and collision rates (per-training rates, CI over trainings) and the optimality ratio
-    path length / exact shortest path over successful episodes: median and IQM of all of them, with a
-    bootstrap CI that resamples trainings (each with its episodes on every map), as every other interval."""
+    """Success and collision rates (per-training rates, CI over trainings) and, over successful episodes,
+    the optimality ratio path length / exact shortest path (to the goal's centre) and the same to the goal
+    disc (`goal_disc_ratio`): median and IQM of all of them, with a bootstrap CI that resamples trainings
+    (each with its episodes on every map), as every other interval."""
     rows = []
     for (s, v), run in study.items():
         if run.eval is None:
             continue
-        t = run.eval
+        t = run.eval.assign(disc_ratio=goal_disc_ratio(run.eval))
         per_seed = t.groupby("seed")[["success", "collision"]].mean()
         by_training = [g["optimality_ratio"].to_numpy() for _, g in t.groupby("seed")]
+        by_training_disc = [g["disc_ratio"].to_numpy() for _, g in t.groupby("seed")]
         rows.append(
             {
                 "scenario": s,
@@ -290,6 +305,8 @@ def greedy_evaluation(study, opt: Options) -> pd.DataFrame:
                 "collision_rate": stats.mean_ci(per_seed["collision"], **opt.boot),
                 "ratio_median": stats.cluster_ci(by_training, np.median, **opt.boot),
                 "ratio_iqm": stats.cluster_ci(by_training, stats.iqm, **opt.boot),
+                "disc_ratio_median": stats.cluster_ci(by_training_disc, np.median, **opt.boot),
+                "disc_ratio_iqm": stats.cluster_ci(by_training_disc, stats.iqm, **opt.boot),
             }
         )
     df = pd.DataFrame(rows)
@@ -815,11 +832,12 @@ def _readme(
         + ", ".join(f"{n} {s} map(s)" for s, n in sorted(set(n_eval.items())))
         + " (random: held-out map seeds 2^31 + i, disjoint from every training map and the same for every "
         "variant). Success and collision rates: per training, then mean over trainings. "
-        "Optimality ratio: path "
+        "Optimality ratio (ratio): path "
         "length / exact shortest path (clearance = the robot radius) over successful episodes; median "
         "and IQM over all of them, with a bootstrap that resamples trainings. The shortest path runs to "
         f"the goal's centre, while an episode succeeds within {GOAL_RADIUS} m of it, so a ratio can fall "
-        "slightly below 1.",
+        "slightly below 1. Disc ratio: the same against the shortest path to that goal disc (the one to "
+        f"the centre less {GOAL_RADIUS} m, since the disc is free of obstacles), which cannot fall below 1.",
         "",
         md_ev,
         "",

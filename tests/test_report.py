@@ -129,3 +129,33 @@ def test_summary_says_where_ours_and_the_papers_part():
     assert "(ours higher in 4, lower in 4)" in lines[2]
     # Ablation: the single switches equal DDQN here; AQRR is the best.
     assert lines[3].startswith("- fixed, ablation: the best single switch by mean reward per step is")
+
+
+def test_greedy_evaluation_gives_the_ratio_to_the_goal_centre_and_to_the_goal_disc():
+    from aqrr.env import GOAL_RADIUS
+
+    # Two trainings on two maps (shortest paths 10.6 and 20.6 m to the centre, 10 and 20 to the disc);
+    # training 1 fails on the second map, so only three episodes count.
+    ev = pd.DataFrame(
+        {
+            "seed": [0, 0, 1, 1],
+            "map_seed": [5, 6, 5, 6],
+            "success": [True, True, True, False],
+            "collision": [False, False, False, True],
+            "path_length": [11.0, 24.0, 12.0, 7.0],
+            "shortest_path": [10.0 + GOAL_RADIUS, 20.0 + GOAL_RADIUS, 10.0 + GOAL_RADIUS, 20.0 + GOAL_RADIUS],
+        }
+    )
+    ev["optimality_ratio"] = np.where(ev["success"], ev["path_length"] / ev["shortest_path"], np.nan)
+    np.testing.assert_allclose(report.goal_disc_ratio(ev), [1.1, 1.2, 1.2, np.nan])
+    study = {
+        ("random", "ddqn"): report.Run(
+            "random", "ddqn", Path("."), {}, {}, _episodes(2, 1, *[lambda a, e: 1] * 2), ev
+        )
+    }
+    row = report.greedy_evaluation(study, report.Options(n_resamples=200)).iloc[0]
+    assert (row["maps"], row["episodes"]) == (2, 4)
+    assert row["success_rate"].value == 0.75 and row["collision_rate"].value == 0.25
+    assert row["disc_ratio_median"].value == pytest.approx(1.2)  # median of 1.1, 1.2, 1.2
+    assert row["ratio_median"].value == pytest.approx(12.0 / 10.6)  # median of 11/10.6, 24/20.6, 12/10.6
+    assert row["disc_ratio_median"].value > row["ratio_median"].value

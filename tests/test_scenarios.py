@@ -111,3 +111,16 @@ def test_padded_obstacles():
     assert p.shape == (sc.MAX_OBSTACLES, 3)
     np.testing.assert_array_equal(p[:5], sc.FIXED_MAP.obstacles)
     assert (p[5:, 2] == 0).all() and (p[5:, :2] < -100).all()
+
+
+def test_every_goal_disc_is_free_so_the_shortest_path_to_it_is_the_one_to_the_goal_less_its_radius():
+    # The report's goal-disc ratio takes the shortest path to the goal disc as the one to the goal's centre
+    # less GOAL_RADIUS. That holds when no point of the disc is within the robot's radius of an obstacle or a
+    # wall (the straight last GOAL_RADIUS into the centre is then always free).
+    from aqrr.env import GOAL_RADIUS
+
+    for m in [make_map("fixed")] + [make_map("random", s) for s in SEEDS]:
+        x, y, r = m.obstacles.T
+        edge = (np.hypot(x - m.goal[0], y - m.goal[1]) - r).min()
+        wall = min(m.goal.min(), g.WORLD_SIZE - m.goal.max())
+        assert min(edge, wall) > GOAL_RADIUS + ROBOT_RADIUS
