@@ -293,8 +293,9 @@ def greedy_evaluation(study, opt: Options) -> pd.DataFrame:
             continue
         t = run.eval.assign(disc_ratio=goal_disc_ratio(run.eval))
         per_seed = t.groupby("seed")[["success", "collision"]].mean()
-        by_training = [g["optimality_ratio"].to_numpy() for _, g in t.groupby("seed")]
-        by_training_disc = [g["disc_ratio"].to_numpy() for _, g in t.groupby("seed")]
+        trainings = [g for _, g in t.groupby("seed")]
+        by_training = [g["optimality_ratio"].to_numpy() for g in trainings]
+        by_training_disc = [g["disc_ratio"].to_numpy() for g in trainings]
         rows.append(
             {
                 "scenario": s,

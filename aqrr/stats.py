@@ -114,10 +114,6 @@ def _iqm(*samples, axis=-1):
     return _scipy_stats().trim_mean(_pooled(*samples), 0.25, axis=-1)
 
 
-def _median(*samples, axis=-1):
-    return np.median(_pooled(*samples), axis=-1)
-
-
 def mean_ci(x, **kw) -> Estimate:
     """Mean of ``x`` with a bootstrap CI (one stratum)."""
     return bootstrap_ci([x], _mean, **kw)
@@ -132,11 +128,6 @@ def iqm(x) -> float:
 def iqm_ci(strata: Sequence, **kw) -> Estimate:
     """IQM of the pooled strata with a stratified bootstrap CI. Pass ``[x]`` for a single stratum."""
     return bootstrap_ci(list(strata), _iqm, **kw)
-
-
-def median_ci(strata: Sequence, **kw) -> Estimate:
-    """Median of the pooled strata with a stratified bootstrap CI."""
-    return bootstrap_ci(list(strata), _median, **kw)
 
 
 def cluster_ci(

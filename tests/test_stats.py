@@ -55,7 +55,8 @@ def test_cluster_ci_resamples_whole_groups():
     # Groups that share an offset: the clustered interval is wider than the per-episode one.
     rng = np.random.default_rng(5)
     groups = [rng.normal(0, 0.1, 50) + rng.normal(0, 1) for _ in range(30)]
-    clustered, by_episode = stats.cluster_ci(groups, np.median), stats.median_ci([np.concatenate(groups)])
+    clustered = stats.cluster_ci(groups, np.median)
+    by_episode = stats.cluster_ci([[x] for x in np.concatenate(groups)], np.median)  # each episode a group
     assert clustered.value == by_episode.value
     assert clustered.high - clustered.low > 3 * (by_episode.high - by_episode.low)
     # NaN dropped, empty groups left out; a single group cannot be resampled.
