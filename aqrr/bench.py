@@ -390,11 +390,19 @@ def _verdict_line(v: dict) -> str:
 
 
 def run_bench(
-    quick: bool = False, as_json: bool = False, device: str = "cpu", seeds=(1, 10, 100), workers: int = 1
+    quick: bool = False,
+    as_json: bool = False,
+    device: str = "cpu",
+    seeds=(1, 10, 100),
+    workers: int = 1,
+    progress: bool = True,
 ) -> dict:
     """The whole benchmark. E > 1 is measured in one process, then with `workers` processes; each FLOP
     utilisation is against the matmul reference with as many threads as the measured processes use
-    together (with --threads 1: one, and one per worker)."""
+    together (with --threads 1: one, and one per worker). `progress`: a bar on stderr, one tick per
+    measurement, updated only between them."""
+    from tqdm import tqdm
+
     from aqrr.config import check_device
     from aqrr.envbench import benchmark_env
 
@@ -406,36 +414,62 @@ def run_bench(
     threads = {w: w * max(1, torch.get_num_threads() // w) for w in counts}
     # --quick: 40 calls per timing, not 200, about a second per reference instead of five (four of them).
     ref_repeats = 40 if quick else 200
-    start = {w: matmul_reference(threads=threads[w], repeats=ref_repeats) for w in counts}
     # The targets' rows (E = 1 and 100) and SB3 are timed three times each, in interleaved rounds, and
     # their medians kept: a host that slows down or speeds up during the run then moves the numerator and
     # the denominator of each target's ratio alike. The other rows are timed once.
     rounds = 1 if quick else 3
+    rows = [
+        (name, E, w) for name in ("ddqn", "aqrr") for E in seeds for w in sorted({min(w, E) for w in counts})
+    ]
+    measurements = (
+        2 * len(counts)  # the references, at the start and the end
+        + len(rows)  # each row's setup, with its one timing for E other than 1 and 100
+        + rounds * (sum(E in (1, 100) for _, E, _ in rows) + 1)  # the rounds, SB3 included
+        + (2 * len(counts) + 2 * (device == "cpu") if 100 in seeds else 0)  # gradient step alone, profiles
+        + 1  # the vector env
+    )
+    bar = tqdm(total=measurements, desc="aqrr bench", unit="timing", disable=not progress, file=sys.stderr)
+
+    def measuring(what: str) -> None:  # names the measurement the bar waits on
+        bar.set_postfix_str(what)
+
+    start = {}
+    for w in counts:
+        measuring(f"matmul reference, {threads[w]} thread(s)")
+        start[w] = matmul_reference(threads=threads[w], repeats=ref_repeats)
+        bar.update()
     timers, timings = {}, {}  # both keyed by (preset, E, workers); timings in the results' order
-    for name in ("ddqn", "aqrr"):
-        for E in seeds:
-            for w in sorted({min(w, E) for w in counts}):
-                timings[name, E, w] = []
-                timer = learner_timer(
-                    name,
-                    E,
-                    steps.get(E, 200 if quick else 1000),
-                    device,
-                    learning_starts=150 if quick else None,
-                    settle=20 if quick else 200,  # each settle step is paid twice: warm and timed runs
-                    workers=w,
-                )
-                if E in (1, 100):
-                    timers[name, E, w] = timer
-                else:
-                    timings[name, E, w].append(timer())
+    for name, E, w in rows:
+        measuring(f"{name} E={E} workers={w}")
+        timings[name, E, w] = []
+        timer = learner_timer(
+            name,
+            E,
+            steps.get(E, 200 if quick else 1000),
+            device,
+            learning_starts=150 if quick else None,
+            settle=20 if quick else 200,  # each settle step is paid twice: warm and timed runs
+            workers=w,
+        )
+        if E in (1, 100):
+            timers[name, E, w] = timer
+        else:
+            timings[name, E, w].append(timer())
+        bar.update()
+    measuring("SB3 DQN setup")
     time_sb3 = sb3_timer(200 if quick else 2000)
+    if time_sb3 is None:
+        bar.total -= rounds
     sb3_rates = []
-    for _ in range(rounds):
-        for key, timer in timers.items():
-            timings[key].append(timer())
+    for i in range(rounds):
+        for (name, E, w), timer in timers.items():
+            measuring(f"round {i + 1}/{rounds}: {name} E={E} workers={w}")
+            timings[name, E, w].append(timer())
+            bar.update()
         if time_sb3 is not None:
+            measuring(f"round {i + 1}/{rounds}: SB3 DQN")
             sb3_rates.append(time_sb3())
+            bar.update()
     results = []
     for (name, E, w), runs in timings.items():
         results.append(
@@ -454,7 +488,9 @@ def run_bench(
     if 100 in seeds:
         for name in ("ddqn", "aqrr"):
             for w in counts:
+                measuring(f"{name} gradient step alone, E={100 // w}")
                 rate, cache_rows = gradient_step_rate(name, 100 // w, 3 if quick else 20, device)
+                bar.update()
                 step_only.append(
                     {
                         "preset": name,
@@ -464,18 +500,27 @@ def run_bench(
                         "target_cache_rows_per_update": cache_rows,
                     }
                 )
+    measuring("vector env")
     env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000, repeats=5)
+    bar.update()
     # Measured again at the end, keeping the higher: a reference slowed by load would flatter the utilisation.
-    end = {w: matmul_reference(threads=threads[w], repeats=ref_repeats) for w in counts}
+    end = {}
+    for w in counts:
+        measuring(f"matmul reference, {threads[w]} thread(s)")
+        end[w] = matmul_reference(threads=threads[w], repeats=ref_repeats)
+        bar.update()
     reference = {w: max(start[w], end[w]) for w in counts}
     for c in step_only:
         flops = update_flops(preset(c["preset"]), acting=False, cache_rows=c["target_cache_rows_per_update"])
         c["flop_utilization"] = c["gradient_steps_per_s"] * flops / reference[c["workers"]]
         if device == "cpu" and c["workers"] == 1:
             # Where the step's time goes: its batched matmuls' share, and their rate inside it.
+            measuring(f"{c['preset']} gradient step's matmul profile")
             prof = matmul_profile(c["preset"], c["seeds"], 2 if quick else 20)
+            bar.update()
             c["matmul_share_of_step"] = prof["bmm_s_per_step"] / prof["ops_s_per_step"]
             c["matmul_flop_utilization"] = prof["bmm_flops_per_step"] / prof["bmm_s_per_step"] / reference[1]
+    bar.close()  # before anything is printed
     for r in results:
         r["flops_per_update"] = update_flops(
             preset(r["preset"]), cache_rows=r["target_cache_rows_per_update"]

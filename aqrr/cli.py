@@ -174,6 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--quick", action="store_true", help="fewer steps, one timing each: about a minute")
     b.add_argument("--json", action="store_true", help="print the results as JSON")
+    b.add_argument("--quiet", action="store_true", help="no progress bar (it is on stderr, --json or not)")
     b.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     b.add_argument(
         "--seeds", type=_positive, nargs="*", default=[1, 10, 100], help="E values (default 1 10 100)"
@@ -314,6 +315,7 @@ def main(argv=None) -> int:
                 device=args.device,
                 seeds=args.seeds,
                 workers=args.workers,
+                progress=not args.quiet,
             )
     except ConfigError as err:
         print(f"aqrr {args.command}: error: {err}", file=sys.stderr)

@@ -336,3 +336,35 @@ def test_bench_without_e100_has_no_targets(monkeypatch):
 
     _fake_timings(monkeypatch, lambda name, E, workers, k: 1.0)
     assert "targets" not in bench.run_bench(as_json=True, seeds=(1, 10), workers=2)
+
+
+@pytest.mark.parametrize("sb3", [True, False])
+@pytest.mark.parametrize("seeds", [(1, 100), (1, 10)])
+def test_bench_progress_bar_ticks_once_per_measurement_and_ends_full(monkeypatch, capsys, seeds, sb3):
+    import aqrr.bench as bench
+
+    log = _fake_timings(monkeypatch, lambda name, E, workers, k: 1.0)
+    if not sb3:
+        monkeypatch.setattr(bench, "sb3_timer", lambda steps: None)
+    bench.run_bench(as_json=True, seeds=seeds, workers=2)
+    # By hand, per preset: rows E = 1 (one process) and E = 10 or 100 (one process and two workers);
+    # three rounds time the E = 1 and E = 100 rows (and SB3); E = 100 adds the gradient step alone with
+    # one and two workers, and a profile; then the env, and the references at the start and the end.
+    timed_in_rounds = 2 * (1 + 2 * (seeds[1] == 100))
+    total = 4 + 2 * 3 + 3 * (timed_in_rounds + sb3) + (6 if seeds[1] == 100 else 0) + 1
+    assert sum(e[0] != "setup" and e != "sb3" for e in log) == 3 * timed_in_rounds + 4 * (seeds[1] == 10)
+    err = capsys.readouterr().err
+    assert f"{total}/{total}" in err and f"{total + 1}/" not in err
+    bench.run_bench(as_json=True, seeds=seeds, workers=2, progress=False)
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize("quiet", [True, False])
+def test_bench_cli_quiet_drops_the_progress_bar(monkeypatch, capsys, quiet):
+    from aqrr.cli import main
+
+    _fake_timings(monkeypatch, lambda name, E, workers, k: 1.0)
+    assert main(["bench", "--seeds", "1", "--workers", "1", "--json", *(["--quiet"] if quiet else [])]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["results"]  # stdout stays the JSON alone either way
+    assert ("aqrr bench:" in err) is not quiet
