@@ -418,8 +418,11 @@ def run_bench(
     # their medians kept: a host that slows down or speeds up during the run then moves the numerator and
     # the denominator of each target's ratio alike. The other rows are timed once.
     rounds = 1 if quick else 3
-    rows = [
-        (name, E, w) for name in ("ddqn", "aqrr") for E in seeds for w in sorted({min(w, E) for w in counts})
+    rows = [  # an E given twice is measured once
+        (name, E, w)
+        for name in ("ddqn", "aqrr")
+        for E in dict.fromkeys(seeds)
+        for w in sorted({min(w, E) for w in counts})
     ]
     measurements = (
         2 * len(counts)  # the references, at the start and the end
@@ -429,15 +432,17 @@ def run_bench(
         + 1  # the vector env
     )
     bar = tqdm(total=measurements, desc="aqrr bench", unit="timing", disable=not progress, file=sys.stderr)
+    measuring = bar.set_postfix_str  # names the measurement under way; bar.update() ticks when it is done
 
-    def measuring(what: str) -> None:  # names the measurement the bar waits on
-        bar.set_postfix_str(what)
+    def references() -> dict[int, float]:
+        refs = {}
+        for w in counts:
+            measuring(f"matmul reference, {threads[w]} thread(s)")
+            refs[w] = matmul_reference(threads=threads[w], repeats=ref_repeats)
+            bar.update()
+        return refs
 
-    start = {}
-    for w in counts:
-        measuring(f"matmul reference, {threads[w]} thread(s)")
-        start[w] = matmul_reference(threads=threads[w], repeats=ref_repeats)
-        bar.update()
+    start = references()
     timers, timings = {}, {}  # both keyed by (preset, E, workers); timings in the results' order
     for name, E, w in rows:
         measuring(f"{name} E={E} workers={w}")
@@ -504,11 +509,7 @@ def run_bench(
     env = benchmark_env(num_envs=100, scenario="random", steps=200 if quick else 2000, repeats=5)
     bar.update()
     # Measured again at the end, keeping the higher: a reference slowed by load would flatter the utilisation.
-    end = {}
-    for w in counts:
-        measuring(f"matmul reference, {threads[w]} thread(s)")
-        end[w] = matmul_reference(threads=threads[w], repeats=ref_repeats)
-        bar.update()
+    end = references()
     reference = {w: max(start[w], end[w]) for w in counts}
     for c in step_only:
         flops = update_flops(preset(c["preset"]), acting=False, cache_rows=c["target_cache_rows_per_update"])

@@ -368,3 +368,15 @@ def test_bench_cli_quiet_drops_the_progress_bar(monkeypatch, capsys, quiet):
     out, err = capsys.readouterr()
     assert json.loads(out)["results"]  # stdout stays the JSON alone either way
     assert ("aqrr bench:" in err) is not quiet
+
+
+def test_bench_measures_an_e_given_twice_once(monkeypatch, capsys):
+    import aqrr.bench as bench
+
+    log = _fake_timings(monkeypatch, lambda name, E, workers, k: 1.0)
+    report = bench.run_bench(as_json=True, seeds=(1, 10, 10), workers=2)
+    assert [(r["preset"], r["seeds"], r["workers"]) for r in report["results"]] == [
+        (p, E, w) for p in ("ddqn", "aqrr") for E, w in ((1, 1), (10, 1), (10, 2))
+    ]
+    assert sum(e[0] == "setup" for e in log) == 6
+    assert "20/20" in capsys.readouterr().err  # the bar ends full, as for seeds (1, 10)
