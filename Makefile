@@ -36,7 +36,7 @@ study: $(STAMP)
 
 # Every stage end to end at smoke size in a temporary copy (outputs kept under $$SMOKE_DIR when set).
 smoke: $(STAMP)
-	PATH=$(abspath $(BIN)):$$PATH $(BIN)/python -m aqrr.smoke
+	PATH=$(abspath $(BIN)):$$PATH $(BIN)/python -m aqrr.commands.smoke
 
 bench: $(STAMP)
 	$(BIN)/aqrr bench

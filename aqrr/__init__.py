@@ -3,7 +3,11 @@
 Importing the package registers the gymnasium environment ``aqrr/PathPlanning-v0``. The learner's API is
 re-exported lazily, so that `gymnasium.make("aqrr/PathPlanning-v0")` does not import torch:
 ``aqrr.PRESETS``, ``aqrr.Config`` and ``aqrr.train``. Greedy evaluation is ``aqrr.evaluate.evaluate``
-(``aqrr.evaluate`` is its module).
+(``aqrr.evaluate`` is the module ``aqrr.study.evaluate``).
+
+The layers, each importing only those before it: ``aqrr.world`` (geometry, maps, scenarios, the env),
+``aqrr.learning`` (config, variants, networks, replay, the learner, its loop and workers, the run directory),
+``aqrr.study`` (evaluation, statistics, tables, figures, recordings, the report) and ``aqrr.commands``.
 """
 
 import os as _os
@@ -15,14 +19,14 @@ import os as _os
 # reads this at its first matmul, so it must be set before one runs; a value the user set is kept.
 _os.environ.setdefault("MKL_CBWR", "AVX2")
 
-from aqrr.env import register_envs as _register_envs  # noqa: E402
+from aqrr.world.env import register_envs as _register_envs  # noqa: E402
 
 _register_envs()
 
 _LAZY = {
-    "PRESETS": ("aqrr.config", "PRESETS"),
-    "Config": ("aqrr.config", "Config"),
-    "train": ("aqrr.learner", "train"),
+    "PRESETS": ("aqrr.learning.variants", "PRESETS"),
+    "Config": ("aqrr.learning.config", "Config"),
+    "train": ("aqrr.learning.learner", "train"),
 }
 
 
@@ -33,5 +37,5 @@ def __getattr__(name: str):
         module, attr = _LAZY[name]
         return getattr(importlib.import_module(module), attr)
     if name == "evaluate":  # the module, imported on first use like the rest
-        return importlib.import_module("aqrr.evaluate")
+        return importlib.import_module("aqrr.study.evaluate")
     raise AttributeError(f"module 'aqrr' has no attribute {name!r}")

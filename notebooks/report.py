@@ -27,7 +27,7 @@ from pathlib import Path
 
 from IPython.display import Markdown, display
 
-from aqrr import report
+from aqrr.study import report
 
 # %% tags=["parameters"]
 runs = "runs"  # the study folder: <runs>/<scenario>/<variant>/ and <runs>/<scenario>/<variant>.ipynb

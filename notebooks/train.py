@@ -32,17 +32,17 @@ import numpy as np
 import torch
 import yaml
 
-from aqrr import config as C
-from aqrr import plotting
-from aqrr import recording as rec
-from aqrr.evaluate import evaluate, save_eval
-from aqrr.learner import stop_worker_server, train
-from aqrr.scenarios import make_map
-from aqrr.stats import per_training
+from aqrr.learning.learner import stop_worker_server, train
+from aqrr.learning.variants import preset
+from aqrr.study import plotting
+from aqrr.study import recording as rec
+from aqrr.study.evaluate import evaluate, save_eval
+from aqrr.study.stats import per_training
+from aqrr.world.scenarios import make_map
 
 # %% tags=["parameters"]
 scenario = "fixed"  # "fixed" or "random"
-variant = "aqrr"  # a preset name of aqrr.config.PRESETS
+variant = "aqrr"  # a variant name of aqrr.learning.variants.VARIANTS
 seeds = 4  # number of trainings: seeds 0 .. seeds-1
 episodes = 10  # episodes per training
 device = "cpu"
@@ -62,7 +62,7 @@ t0 = time.time()
 if int(threads):
     torch.set_num_threads(int(threads))
 overrides = yaml.safe_load(Path(params_file).read_text()).get("config", {}) if params_file else {}
-cfg = C.preset(variant).replace(**overrides, episodes=int(episodes))
+cfg = preset(variant).replace(**overrides, episodes=int(episodes))
 seed_list = list(range(int(seeds)))
 traced_episodes = sorted({int(round(e)) for e in np.linspace(0, cfg.episodes - 1, int(trace_episodes))})
 print(f"{variant} on {scenario}: {len(seed_list)} seeds x {cfg.episodes} episodes on {device}")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from aqrr.bench import (
+from aqrr.commands.bench import (
     gradient_step_rate,
     host_drift_warning,
     learner_timer,
@@ -18,7 +18,7 @@ from aqrr.bench import (
     target_verdicts,
     update_flops,
 )
-from aqrr.config import PRESETS, preset
+from aqrr.learning.variants import PRESETS, preset
 
 
 def test_update_flops_by_hand():
@@ -40,7 +40,7 @@ def test_update_flops_by_hand():
 
 def test_cache_rows_counted_per_stored_transition_and_snapshot_refresh():
     """The count behind the cached FLOPs: K rows per stored transition, and a seed's whole fill per sync."""
-    from aqrr.learner import Learner
+    from aqrr.learning.learner import Learner
 
     cfg = preset("aqrr").replace(avg_k=3, batch_size=4, buffer_size=50, learning_starts=4, target_sync=2)
     learner = Learner(cfg, [0, 1], obs_dim=10, n_actions=5)
@@ -100,7 +100,7 @@ def test_sb3_timer_leaves_no_log_folder(tmp_path, monkeypatch):
     pytest.importorskip("stable_baselines3")
     import tempfile
 
-    from aqrr.bench import sb3_timer
+    from aqrr.commands.bench import sb3_timer
 
     monkeypatch.delenv("SB3_LOGDIR", raising=False)
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
@@ -165,10 +165,10 @@ def test_bench_json_is_one_document_in_the_issues_shape(capsys):
 
 
 def _fake_timings(monkeypatch, rate):
-    """Replace every timing in aqrr.bench by a fake: each call is logged; the k-th timing of a row reads
+    """Replace every timing in aqrr.commands.bench by a fake: each call is logged; the k-th timing of a row reads
     rate(preset, E, workers, k), SB3's k-th reads 10 k."""
-    import aqrr.bench as bench
-    import aqrr.envbench
+    import aqrr.commands.bench as bench
+    import aqrr.commands.envbench
 
     log, counts = [], {}
 
@@ -195,12 +195,12 @@ def _fake_timings(monkeypatch, rate):
     monkeypatch.setattr(bench, "gradient_step_rate", lambda name, E, steps, device: (1.0, 0.0))
     profile = {"bmm_s_per_step": 1.0, "ops_s_per_step": 2.0, "bmm_flops_per_step": 1.0}
     monkeypatch.setattr(bench, "matmul_profile", lambda name, E, steps: profile)
-    monkeypatch.setattr(aqrr.envbench, "benchmark_env", lambda **kw: {"env_steps_per_s": 1.0})
+    monkeypatch.setattr(aqrr.commands.envbench, "benchmark_env", lambda **kw: {"env_steps_per_s": 1.0})
     return log
 
 
 def test_bench_times_the_targets_rows_and_sb3_in_interleaved_rounds(monkeypatch):
-    import aqrr.bench as bench
+    import aqrr.commands.bench as bench
 
     log = _fake_timings(monkeypatch, lambda name, E, workers, k: float(k))
     report = bench.run_bench(as_json=True, seeds=(1, 10), workers=2)
@@ -227,7 +227,7 @@ def test_bench_times_the_targets_rows_and_sb3_in_interleaved_rounds(monkeypatch)
 
 
 def test_bench_gives_each_rounds_own_ratios_beside_the_ratio_of_medians(monkeypatch, capsys):
-    import aqrr.bench as bench
+    import aqrr.commands.bench as bench
 
     # aqrr at E = 1 reads 1, 2, 4 in rounds 1-3; at E = 100, 300, 200, 100 (two workers: twice that).
     def rate(name, E, workers, k):
@@ -245,7 +245,7 @@ def test_bench_gives_each_rounds_own_ratios_beside_the_ratio_of_medians(monkeypa
 
 
 def test_bench_gives_the_median_of_the_rounds_ratios_which_keeps_each_rounds_pairing(monkeypatch):
-    import aqrr.bench as bench
+    import aqrr.commands.bench as bench
 
     # aqrr at E = 1 reads 1, 4, 2 in rounds 1-3 and at E = 100 300, 200, 100: the medians (2 and 200) come
     # from different rounds, so the medians' ratio (100) is not the median of the rounds' ratios (50).
@@ -309,7 +309,7 @@ def test_target_verdicts_are_not_counted_for_a_quick_or_warned_run(flags, quick)
 
 
 def test_bench_ends_with_the_targets_met_or_missed_by_the_medians_and_the_rounds_median(monkeypatch, capsys):
-    import aqrr.bench as bench
+    import aqrr.commands.bench as bench
 
     # aqrr at E = 1 reads 1, 2, 4 in rounds 1-3, at E = 100 with two workers 14, 30, 40: the medians' ratio is
     # 30 / 2 = 15, met, and the rounds' ratios 14, 15, 10 have median 14, missed. SB3 reads 10, 20, 30.
@@ -332,7 +332,7 @@ def test_bench_ends_with_the_targets_met_or_missed_by_the_medians_and_the_rounds
 
 
 def test_bench_without_e100_has_no_targets(monkeypatch):
-    import aqrr.bench as bench
+    import aqrr.commands.bench as bench
 
     _fake_timings(monkeypatch, lambda name, E, workers, k: 1.0)
     assert "targets" not in bench.run_bench(as_json=True, seeds=(1, 10), workers=2)
@@ -341,7 +341,7 @@ def test_bench_without_e100_has_no_targets(monkeypatch):
 @pytest.mark.parametrize("sb3", [True, False])
 @pytest.mark.parametrize("seeds", [(1, 100), (1, 10)])
 def test_bench_progress_bar_ticks_once_per_measurement_and_ends_full(monkeypatch, capsys, seeds, sb3):
-    import aqrr.bench as bench
+    import aqrr.commands.bench as bench
 
     log = _fake_timings(monkeypatch, lambda name, E, workers, k: 1.0)
     if not sb3:
@@ -361,7 +361,7 @@ def test_bench_progress_bar_ticks_once_per_measurement_and_ends_full(monkeypatch
 
 @pytest.mark.parametrize("quiet", [True, False])
 def test_bench_cli_quiet_drops_the_progress_bar(monkeypatch, capsys, quiet):
-    from aqrr.cli import main
+    from aqrr.commands.cli import main
 
     _fake_timings(monkeypatch, lambda name, E, workers, k: 1.0)
     assert main(["bench", "--seeds", "1", "--workers", "1", "--json", *(["--quiet"] if quiet else [])]) == 0
@@ -371,7 +371,7 @@ def test_bench_cli_quiet_drops_the_progress_bar(monkeypatch, capsys, quiet):
 
 
 def test_bench_measures_an_e_given_twice_once(monkeypatch, capsys):
-    import aqrr.bench as bench
+    import aqrr.commands.bench as bench
 
     log = _fake_timings(monkeypatch, lambda name, E, workers, k: 1.0)
     report = bench.run_bench(as_json=True, seeds=(1, 10, 10), workers=2)

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from aqrr.cartpole import CARTPOLE, greedy_returns, solve_cartpole
-from aqrr.cli import main
-from aqrr.config import ConfigError
-from aqrr.nets import init_params, q_values
+from aqrr.commands.cartpole import CARTPOLE, greedy_returns, solve_cartpole
+from aqrr.commands.cli import main
+from aqrr.learning.config import ConfigError
+from aqrr.learning.nets import init_params, q_values
 
 
 def test_greedy_returns_are_each_seeds_mean_over_its_own_seeded_episodes():

@@ -12,9 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import aqrr  # noqa: F401  (registers the env)
-from aqrr import env as E
-from aqrr import geometry as g
-from aqrr.scenarios import MAX_OBSTACLES, ROBOT_RADIUS, Map, make_map
+from aqrr.world import env as E
+from aqrr.world import geometry as g
+from aqrr.world.maps import MAX_OBSTACLES, ROBOT_RADIUS, Map
+from aqrr.world.scenarios import make_map
 
 DIAG = 25.0 * math.sqrt(2.0)
 INFO_KEYS = {
@@ -66,13 +67,13 @@ def test_make_and_make_vec():
 def test_register_is_idempotent():
     E.register_envs()
     E.register_envs()
-    assert gym.spec(E.ENV_ID).vector_entry_point == "aqrr.env:PathPlanningVectorEnv"
+    assert gym.spec(E.ENV_ID).vector_entry_point == "aqrr.world.env:PathPlanningVectorEnv"
 
 
 def test_bad_arguments():
-    with pytest.raises(ValueError, match="allowed: fixed, random"):
+    with pytest.raises(ValueError, match="choose one of: fixed, random"):
         E.PathPlanningEnv(scenario="maze")
-    with pytest.raises(ValueError, match="allowed: fixed, random"):
+    with pytest.raises(ValueError, match="choose one of: fixed, random"):
         E.PathPlanningVectorEnv(num_envs=2, scenario="maze")
     env = E.PathPlanningVectorEnv(num_envs=2)
     env.reset(seed=0)
@@ -401,7 +402,7 @@ def test_plotting_helpers_draw_onto_a_given_axis():
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from aqrr import plotting
+    from aqrr.world import render as plotting
 
     fig = Figure()
     FigureCanvasAgg(fig)

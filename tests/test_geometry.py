@@ -8,8 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aqrr import geometry as g
-from aqrr.scenarios import FIXED_MAP, ROBOT_RADIUS, make_map
+from aqrr.world import geometry as g
+from aqrr.world.maps import FIXED_MAP, ROBOT_RADIUS
+from aqrr.world.scenarios import make_map
 
 SIZE = g.WORLD_SIZE
 

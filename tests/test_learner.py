@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from aqrr.config import PRESETS, Config
-from aqrr.learner import Learner, keep_freed_memory, train
-from aqrr.nets import (
+from aqrr.learning.config import Config
+from aqrr.learning.learner import Learner, keep_freed_memory, train
+from aqrr.learning.nets import (
     StackedAdam,
     _weight_grad,
     flatten,
@@ -22,6 +22,7 @@ from aqrr.nets import (
     unflatten,
     with_ones,
 )
+from aqrr.learning.variants import PRESETS
 
 
 def constant_net(learner_params, values):
@@ -395,8 +396,8 @@ def test_package_exports_the_learner_api():
 
     assert aqrr.PRESETS["aqrr"].avg_k == 5 and aqrr.train is train
     assert isinstance(aqrr.Config(), Config)
-    # aqrr.evaluate is the module, reachable without importing it by name (a fresh interpreter: here other
-    # tests have imported it already)
+    # aqrr.evaluate is the module aqrr.study.evaluate, reachable without importing it by name (a fresh
+    # interpreter: here other tests have imported it already)
     code = "import aqrr; assert callable(aqrr.evaluate.evaluate)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
 

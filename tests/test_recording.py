@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from aqrr import recording
+from aqrr.study import recording
 
 
 def _fake_map(scenario, map_seed):

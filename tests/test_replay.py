@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from aqrr.config import Config
-from aqrr.replay import (
+from aqrr.learning.config import Config
+from aqrr.learning.replay import (
     EpisodeStager,
     Replay,
     Ring,
@@ -14,7 +14,7 @@ from aqrr.replay import (
     reward_prioritized,
     reward_to_go,
 )
-from aqrr.streams import SeedStreams
+from aqrr.learning.streams import SeedStreams
 
 
 def run_episode(stager, length, end, rewards=None, E=1):
@@ -235,7 +235,7 @@ def test_ring_wraps_around_fifo():
 def test_ring_memory_is_zeroed_and_outlives_its_mapping():
     import gc
 
-    from aqrr.replay import _zeros
+    from aqrr.learning.replay import _zeros
 
     t = _zeros((3, 4, 5), "cpu")
     gc.collect()  # the mapping has no other reference: the tensor must keep it alive
@@ -340,8 +340,8 @@ def test_reward_prioritized_compiled_equals_torch():
 def test_reward_prioritized_fill_order_equals_stable_argsort():
     """The fill's integer-key sort against numpy's stable argsort: ties among the uniforms, the streams'
     own uniforms, and inputs that are not k·2^-53 (which take the argsort)."""
-    from aqrr.replay import _ascending_stable_order
-    from aqrr.streams import SeedStreams
+    from aqrr.learning.replay import _ascending_stable_order
+    from aqrr.learning.streams import SeedStreams
 
     g = np.random.default_rng(5)
     cases = [

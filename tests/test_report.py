@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from aqrr import report
+from aqrr.study import report
 
 
 def _episodes(seeds: int, episodes: int, ret, steps) -> pd.DataFrame:
@@ -132,7 +132,7 @@ def test_summary_says_where_ours_and_the_papers_part():
 
 
 def test_greedy_evaluation_gives_the_ratio_to_the_goal_centre_and_to_the_goal_disc():
-    from aqrr.env import GOAL_RADIUS
+    from aqrr.world.env import GOAL_RADIUS
 
     # Two trainings on two maps (shortest paths 10.6 and 20.6 m to the centre, 10 and 20 to the disc);
     # training 1 fails on the second map, so only three episodes count.

@@ -1,4 +1,4 @@
-"""The pipeline at smoke size: `python -m aqrr.smoke` runs every train stage and the report (dvc repro)."""
+"""The pipeline at smoke size: `python -m aqrr.commands.smoke` runs every train stage and the report (dvc repro)."""
 
 import os
 import subprocess
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from aqrr import smoke
+from aqrr.commands import smoke
 
 
 def test_smoke_params_merge_sizes_only():
@@ -28,7 +28,7 @@ def test_smoke_end_to_end(tmp_path):
     env = dict(os.environ, SMOKE_DIR=str(tmp_path))
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
     proc = subprocess.run(
-        [sys.executable, "-m", "aqrr.smoke"], env=env, capture_output=True, text=True, timeout=1200
+        [sys.executable, "-m", "aqrr.commands.smoke"], env=env, capture_output=True, text=True, timeout=1200
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     work = tmp_path / "repo"

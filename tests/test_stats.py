@@ -1,9 +1,9 @@
-"""Closed-form checks of the interval estimates in aqrr.stats."""
+"""Closed-form checks of the interval estimates in aqrr.study.stats."""
 
 import numpy as np
 import pytest
 
-from aqrr import stats
+from aqrr.study import stats
 
 
 def test_prob_improvement_hand_made():

@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from aqrr.streams import SeedStreams
+from aqrr.learning.streams import SeedStreams
 
 
 def test_splitmix64_reference_output():

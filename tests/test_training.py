@@ -14,10 +14,12 @@ import pandas as pd
 import pytest
 import torch
 
-from aqrr.cli import main
-from aqrr.config import PRESETS, ConfigError, preset
-from aqrr.evaluate import evaluate, held_out_map_seeds
-from aqrr.learner import StoppedEarly, TrainingDiverged, stop_worker_server, train
+from aqrr.commands.cli import main
+from aqrr.learning.config import ConfigError
+from aqrr.learning.learner import StoppedEarly, TrainingDiverged, stop_worker_server, train
+from aqrr.learning.variants import PRESETS, preset
+from aqrr.study.evaluate import evaluate
+from aqrr.world.scenarios import SCENARIOS
 
 SMALL = {"learning_starts": 64, "batch_size": 32, "buffer_size": 2000, "target_sync": 20}
 
@@ -41,7 +43,7 @@ def test_every_preset_trains_a_few_hundred_steps(name):
 def test_each_step_is_stored_once_and_the_reset_step_never(monkeypatch, name):
     """Under NEXT_STEP autoreset the step after an episode's end only resets the env: it must not be stored.
     Over a whole run, each seed stores one transition per step of its episodes, and nothing else."""
-    from aqrr.learner import Learner
+    from aqrr.learning.learner import Learner
 
     stored = collections.Counter()
     real_store = Learner.store
@@ -74,7 +76,7 @@ def test_same_seeds_same_run_different_seeds_differ():
 
 @pytest.mark.parametrize("name", ["aqrr", "ecms_ddqn", "ms_ddqn"])
 def test_a_seed_trains_the_same_alone_as_in_a_batch(name):
-    """Every random choice comes from the seed's own stream (aqrr.streams), so seed 3's whole training,
+    """Every random choice comes from the seed's own stream (aqrr.learning.streams), so seed 3's whole training,
     learning included, must not depend on which seeds share its batch, nor on where it sits in it."""
     cfg = preset(name).replace(episodes=25, **SMALL)
     alone = train(cfg, [3], scenario="random", progress=False)
@@ -108,8 +110,8 @@ _KILLABLE_RUN = """
 import sys
 import torch
 torch.set_num_threads(1)
-from aqrr.config import preset
-from aqrr.learner import train
+from aqrr.learning.variants import preset
+from aqrr.learning.learner import train
 cfg = preset("aqrr").replace(episodes=20, checkpoint_every=2, **{small!r})
 train(cfg, [0, 1, 2], scenario="random", out=sys.argv[1], progress=False, resume=sys.argv[2] == "1")
 """
@@ -178,7 +180,7 @@ def test_divergence_stops_with_a_clear_error_and_keeps_the_checkpoint(tmp_path):
 def test_evaluate_runs_every_seed_on_every_map(tmp_path):
     cfg = preset("ddqn").replace(episodes=2, **SMALL)
     train(cfg, [0, 1], scenario="random", out=tmp_path, progress=False)
-    maps = held_out_map_seeds(3)
+    maps = SCENARIOS["random"].eval_map_seeds(3)
     ev = evaluate(tmp_path, "random", maps)
     t = ev.table
     assert len(t) == 6 and sorted(set(t["map_seed"])) == maps and sorted(set(t["seed"])) == [0, 1]
@@ -295,8 +297,8 @@ def _two_workers_on_a_failing_env(env_id: str, timeout: int) -> subprocess.Compl
     """Seeds 0 and 1 of `ddqn` with 100,000 episodes each on one of tests/crashing_env.py's envs, in a fresh
     process with two workers; its stdout is the RuntimeError's message."""
     code = (
-        "from aqrr.config import preset\n"
-        "from aqrr.learner import train\n"
+        "from aqrr.learning.variants import preset\n"
+        "from aqrr.learning.learner import train\n"
         "try:\n"
         "    train(preset('ddqn').replace(episodes=100_000), [0, 1],"
         f" env_id='crashing_env:{env_id}', progress=False, workers=2)\n"
@@ -322,8 +324,8 @@ def test_a_failing_worker_leaves_no_leaked_semaphore_behind():
     """When one worker diverges the other is terminated; Python's resource tracker used to warn at exit of
     the semaphore tqdm had made in it."""
     code = (
-        "from aqrr.config import preset\n"
-        "from aqrr.learner import TrainingDiverged, train\n"
+        "from aqrr.learning.variants import preset\n"
+        "from aqrr.learning.learner import TrainingDiverged, train\n"
         "cfg = preset('ddqn').replace(lr=1e12, episodes=50, learning_starts=32, batch_size=32,"
         " max_episode_steps=100)\n"
         "try:\n"
@@ -347,7 +349,7 @@ def test_a_dead_worker_fails_the_run_at_once():
 
 
 def test_cli_parses_a_field_by_its_declared_type():
-    from aqrr.cli import _parse_overrides
+    from aqrr.commands.cli import _parse_overrides
 
     cfg = _parse_overrides(preset("ddqn"), [("eps_decay_episodes", "45.5"), ("hidden", "8,4")])
     assert cfg.eps_decay_episodes == 45.5 and cfg.hidden == (8, 4)  # a float field whose default is 90

@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from aqrr import stats
-from aqrr.bench import machine_info
-from aqrr.evaluate import load_eval, save_eval  # noqa: F401  (re-exported for the notebooks)
-from aqrr.plotting import COLORS, LABELS, plot_learning_curves, plot_paths_on_map, shortest  # noqa: F401
-from aqrr.stats import per_training
+from aqrr.commands.bench import machine_info
+from aqrr.study import stats
+from aqrr.study.evaluate import load_eval, save_eval  # noqa: F401  (re-exported for the notebooks)
+from aqrr.study.plotting import COLORS, LABELS, plot_learning_curves, plot_paths_on_map, shortest  # noqa: F401
+from aqrr.study.stats import per_training
 
 SCENARIOS = ("fixed", "random")
 VARIANTS = ("ddqn", "ms_ddqn", "ecms_ddqn", "avg_only", "redist_only", "prio_only", "aqrr")
@@ -276,7 +276,7 @@ def goal_disc_ratio(t: pd.DataFrame) -> pd.Series:
     robot's radius to every obstacle edge and wall, tested), so the straight last GOAL_RADIUS into the centre
     is always free, and no path reaches the disc sooner. Unlike the optimality ratio to the centre, which the
     issue asks for, it cannot fall below 1."""
-    from aqrr.env import GOAL_RADIUS
+    from aqrr.world.env import GOAL_RADIUS
 
     ratio = t["path_length"] / (t["shortest_path"] - GOAL_RADIUS)
     return ratio.where(t["success"].astype(bool))
@@ -555,7 +555,7 @@ def figure_fixed_paths(study, seed: int = 0):
     never the best), plus every seed's path per algorithm in a second figure."""
     import matplotlib.pyplot as plt
 
-    from aqrr.scenarios import make_map
+    from aqrr.world.scenarios import make_map
 
     m = make_map("fixed")
     runs = {
@@ -586,7 +586,7 @@ def figure_random_paths(study, opt: Options, seed: int = 0):
     """Fig. 10: the four paper algorithms on the first held-out random maps (training ``seed``)."""
     import matplotlib.pyplot as plt
 
-    from aqrr.scenarios import make_map
+    from aqrr.world.scenarios import make_map
 
     runs = {
         v: study[("random", v)]
@@ -767,7 +767,7 @@ def _span(tm: pd.DataFrame) -> str:
 def _readme(
     study, opt, md_tables, md_imp, md_abl, md_ev, md_cl, cl, figs, md_tm, tm, machine, html, paper, gist
 ) -> str:
-    from aqrr.env import GOAL_RADIUS
+    from aqrr.world.env import GOAL_RADIUS
 
     any_run = next(iter(study.values()))
     seeds = int(any_run.episodes["seed"].nunique())

@@ -11,7 +11,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
-from aqrr.geometry import WORLD_SIZE
+from aqrr.world.geometry import WORLD_SIZE
 
 OBSTACLE_COLOR = "#7a7a7a"
 START_COLOR = "#f2c200"  # yellow start, red goal, as in the paper's figures
@@ -31,7 +31,7 @@ def draw_map(
 ):
     """Draw the square, the obstacles and start/goal markers.
 
-    ``map_or_obstacles`` is an ``aqrr.scenarios.Map`` (its start and goal are used unless given) or an
+    ``map_or_obstacles`` is an ``aqrr.world.maps.Map`` (its start and goal are used unless given) or an
     (n, 3) array of circles; rows with radius <= 0 (padding) are skipped. ``goal_radius`` draws the goal
     region as a dashed circle (None: none).
     """
@@ -94,70 +94,3 @@ def render_rgb(obstacles, start, goal, position, heading, trail=None, radius=0.3
     ax.set_axis_off()
     fig.canvas.draw()
     return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-
-
-# --- study figures (shared by the train notebook and the report) -------------------------------------
-
-LABELS = {
-    "ddqn": "DDQN",
-    "ms_ddqn": "MS-DDQN",
-    "ecms_ddqn": "ECMS-DDQN",
-    "aqrr": "AQRR-DDQN",
-    "avg_only": "avg only (K=5)",
-    "redist_only": "redistribution only",
-    "prio_only": "prioritized only",
-}
-# The paper's Figs. 7 and 10 draw DDQN, MS-DDQN, ECMS-DDQN and AQRR-DDQN in blue, orange, green and red.
-COLORS = {
-    "ddqn": "C0",
-    "ms_ddqn": "C1",
-    "ecms_ddqn": "C2",
-    "aqrr": "C3",
-    "avg_only": "C4",
-    "redist_only": "C5",
-    "prio_only": "C6",
-}
-
-
-def plot_learning_curves(ax, runs: dict, seed: int = 0, n_resamples: int = 2000):
-    """Return per episode: mean over seeds with a 95% bootstrap band, one line per variant (Figs. 6/9)."""
-    from aqrr import stats
-
-    for v, episodes in runs.items():
-        wide = episodes.pivot(index="seed", columns="episode", values="return").to_numpy()
-        mean, low, high = stats.mean_band(wide, seed=seed, n_resamples=n_resamples)
-        x = np.arange(wide.shape[1])
-        ax.plot(x, mean, color=COLORS.get(v), label=LABELS.get(v, v), lw=1.3)
-        ax.fill_between(x, low, high, color=COLORS.get(v), alpha=0.2, lw=0)
-    ax.set_xlabel("episode")
-    ax.set_ylabel("return (sum of rewards)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    return ax
-
-
-def shortest(m) -> tuple[float, np.ndarray]:
-    from aqrr.geometry import shortest_path
-    from aqrr.scenarios import ROBOT_RADIUS
-
-    # The robot is a disc: its centre's shortest path keeps one radius away from every obstacle.
-    length, waypoints = shortest_path(m.start, m.goal, m.obstacles, clearance=ROBOT_RADIUS)
-    return float(length), np.asarray(waypoints, dtype=float)
-
-
-def plot_paths_on_map(ax, m, paths: dict[str, np.ndarray], title: str | None = None):
-    """One map, one path per variant, and the exact shortest path (dashed black)."""
-    from aqrr.plotting import draw_map, draw_paths
-
-    draw_map(ax, m)
-    length, wp = shortest(m)
-    ax.plot(wp[:, 0], wp[:, 1], "k--", lw=1, label=f"shortest ({length:.1f} m)")
-    draw_paths(
-        ax,
-        list(paths.values()),
-        labels=[LABELS.get(v, v) for v in paths],
-        colors=[COLORS.get(v) for v in paths],
-    )
-    if title:
-        ax.set_title(title, fontsize=9)
-    return ax

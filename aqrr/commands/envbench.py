@@ -7,8 +7,7 @@ import time
 
 import numpy as np
 
-from aqrr import scenarios
-from aqrr.env import PathPlanningVectorEnv
+from aqrr.world.env import PathPlanningVectorEnv
 
 
 def benchmark_env(
@@ -47,13 +46,13 @@ def benchmark_env(
         # Per second of this process's CPU time: what wall time would be on an idle machine (shared boxes).
         "env_steps_per_cpu_s": statistics.median(cpu_rates),
         "resets_per_1000_env_steps": 1000.0 * resets / (num_envs * steps),
-        "n_obstacles": scenarios.MAX_OBSTACLES,  # obstacle slots every step is computed against
+        "n_obstacles": maps.MAX_OBSTACLES,  # obstacle slots every step is computed against
     }
 
 
 def benchmark_maps(n_maps: int = 2000, first_seed: int = 2**40) -> dict:
     """Mean time to generate one accepted random map, bypassing the cache (seeds no one else uses)."""
-    generate = scenarios._random_map.__wrapped__
+    generate = maps._random_map.__wrapped__
     t0, c0 = time.perf_counter(), time.process_time()
     for s in range(first_seed, first_seed + n_maps):
         generate(s)
@@ -66,7 +65,7 @@ def benchmark_maps(n_maps: int = 2000, first_seed: int = 2**40) -> dict:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    for sc in scenarios.SCENARIOS:
+    for sc in SCENARIOS:
         print(benchmark_env(scenario=sc))
     print(benchmark_env(scenario="random", collision_terminates=False))
     print(benchmark_maps())

@@ -1,4 +1,4 @@
-"""Run the whole pipeline at smoke size: ``python -m aqrr.smoke`` (``make smoke``).
+"""Run the whole pipeline at smoke size: ``python -m aqrr.commands.smoke`` (``make smoke``).
 
 Copies the repository (without .venv, runs, caches or the DVC cache) to $SMOKE_DIR or a temporary folder,
 merges the ``smoke:`` section of params.yaml over the study protocol there, runs ``dvc repro`` (all 14 train
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import yaml
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 # Not copied: the environment, every output, and caches (a stale run would hide a broken stage).
 IGNORE = shutil.ignore_patterns(
     ".venv",

@@ -2,7 +2,7 @@
 
 The world is the square [0, size]^2 with circular obstacles given as rows (x, y, r). Batched functions take
 obstacles as an [N, M, 3] array (one padded row set per environment); a padding row has radius 0 and a
-centre far outside the square (see ``aqrr.scenarios.PAD_ROW``), so it never hits anything and needs no mask.
+centre far outside the square (see ``aqrr.world.maps.PAD_ROW``), so it never hits anything and needs no mask.
 
 ``shortest_path`` is the oracle every planned path is measured against: the exact Euclidean shortest path
 from start to goal among circles inflated by ``clearance``, inside the square shrunk by ``clearance``

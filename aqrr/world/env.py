@@ -32,9 +32,9 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from aqrr import scenarios
-from aqrr.geometry import WORLD_SIZE, kernel, ray_length, swept_hit
-from aqrr.scenarios import MAX_OBSTACLES, PAD_ROW, ROBOT_RADIUS, make_map
+from aqrr.world.geometry import WORLD_SIZE, kernel, ray_length, swept_hit
+from aqrr.world.maps import MAX_OBSTACLES, PAD_ROW, ROBOT_RADIUS
+from aqrr.world.scenarios import scenario as get_scenario
 
 ENV_ID = "aqrr/PathPlanning-v0"
 
@@ -144,17 +144,17 @@ class _Core:
         """Start new episodes in sub-envs ``idx``. For ``idx[j]``: ``maps[j]`` (a Map) is used as given,
         else ``map_seeds[j]`` (>= 0) forces a random map, else the seed is drawn from the sub-env's own
         generator. ``fixed`` ignores seeds; ``map_seeds`` reads -1 for the fixed and for given maps."""
-        chosen = []
+        chosen, sc = [], get_scenario(self.scenario)
         for j, i in enumerate(idx):
             forced = None if map_seeds is None else map_seeds[j]
             m = None if maps is None else maps[j]
-            if m is not None or self.scenario == "fixed":
+            if m is not None or not sc.draws_map_seeds:
                 seed = -1
             elif forced is None or forced < 0:
                 seed = int(self.rngs[i].integers(0, 2**31))
             else:
                 seed = int(forced)
-            m = m if m is not None else make_map(self.scenario, seed)
+            m = m if m is not None else sc.map(seed)
             circles = np.asarray(m.obstacles, dtype=float).reshape(-1, 3)
             if len(circles) > _M:  # checked for every map before any is written
                 raise ValueError(f"a map may hold at most {MAX_OBSTACLES} obstacles, got {len(circles)}")
@@ -227,7 +227,7 @@ class _Core:
         return self.table[_COUNT].astype(np.int64)
 
 
-# The step's compiled loops over sub-envs (see aqrr.geometry.kernel), reading and writing ``_Core.table``.
+# The step's compiled loops over sub-envs (see aqrr.world.geometry.kernel), reading and writing ``_Core.table``.
 
 
 @kernel
@@ -323,8 +323,7 @@ def _write_map(t, i, circles, start, goal, heading):
 
 
 def _check_kwargs(scenario, max_episode_steps, render_mode, modes):
-    if scenario not in scenarios.SCENARIOS:
-        make_map(scenario, 0)  # raises the one-line ValueError
+    get_scenario(scenario)  # an unknown name raises the one-line error
     if max_episode_steps is None or int(max_episode_steps) < 1:
         raise ValueError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}")
     if render_mode is not None and render_mode not in modes:
@@ -333,7 +332,7 @@ def _check_kwargs(scenario, max_episode_steps, render_mode, modes):
 
 class PathPlanningEnv(gymnasium.Env):
     """One robot in the 25 m square. ``reset(options={"map_seed": k})`` forces random map k;
-    ``reset(options={"map": aqrr.scenarios.Map(...)})`` runs a given map (any 0..MAX_OBSTACLES circles).
+    ``reset(options={"map": aqrr.world.maps.Map(...)})`` runs a given map (any 0..MAX_OBSTACLES circles).
 
     Attributes: ``obstacles`` (n, 3), ``start``, ``goal``, ``position`` (2,), ``heading`` (radians),
     ``robot_radius``, ``map_seed`` (-1 on ``fixed``).
@@ -377,7 +376,7 @@ class PathPlanningEnv(gymnasium.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        from aqrr.plotting import render_rgb
+        from aqrr.world.render import render_rgb
 
         trail = np.array(self._trail)
         return render_rgb(self.obstacles, self.start, self.goal, self.position, self.heading, trail)
@@ -464,7 +463,7 @@ class PathPlanningVectorEnv(VectorEnv):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        from aqrr.plotting import render_rgb
+        from aqrr.world.render import render_rgb
 
         c, counts = self._core, self._core.counts
         return tuple(
@@ -507,7 +506,7 @@ def register_envs() -> None:
         return
     gymnasium.register(
         id=ENV_ID,
-        entry_point="aqrr.env:PathPlanningEnv",
-        vector_entry_point="aqrr.env:PathPlanningVectorEnv",
+        entry_point="aqrr.world.env:PathPlanningEnv",
+        vector_entry_point="aqrr.world.env:PathPlanningVectorEnv",
         max_episode_steps=1000,
     )

@@ -95,13 +95,13 @@ def write_recording(
 
     ``traces`` is the learner's traces.json, ``episodes`` its per-episode table, ``eval_table``/``eval_paths``
     the greedy evaluation (rows aligned). ``get_map(scenario, map_seed)`` gives an evaluation map (default:
-    ``aqrr.scenarios.make_map``). Only the first ``eval_maps_logged`` evaluation maps are logged (None: all):
+    ``aqrr.world.maps.make_map``). Only the first ``eval_maps_logged`` evaluation maps are logged (None: all):
     a hundred maps of a hundred overlaid paths each is more than a viewer can show usefully.
     """
     if len(eval_table) != len(eval_paths):
         raise ValueError(f"eval_table has {len(eval_table)} rows but eval_paths has {len(eval_paths)} paths")
     if get_map is None:
-        from aqrr.scenarios import make_map as get_map
+        from aqrr.world.scenarios import make_map as get_map
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream("aqrr", recording_id=f"aqrr-{scenario}-{variant}")

@@ -1,6 +1,6 @@
 """The DDQN family, trained as a batch of seeds in lockstep.
 
-One learner, orthogonal switches (aqrr.config.Config): n-step returns, the averaged target of K snapshots,
+One learner, orthogonal switches (aqrr.learning.config.Config): n-step returns, the averaged target of K snapshots,
 the paper's reward redistribution, and three batch-selection rules. Every tensor carries a leading seed axis
 E; seed e sees only its own env, replay, network and optimiser slice, so a batch of E seeds computes E
 independent trainings at once. A seed that has not yet stored `learning_starts` transitions, or that has
@@ -26,10 +26,19 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from aqrr.config import Config, ConfigError, check_device
-from aqrr.nets import StackedAdam, flatten, forward, init_params, q_values, td_loss_grad, unflatten, with_ones
-from aqrr.replay import EpisodeStager, Replay, with_states
-from aqrr.streams import SeedStreams
+from aqrr.learning.config import Config, ConfigError, check_device
+from aqrr.learning.nets import (
+    StackedAdam,
+    flatten,
+    forward,
+    init_params,
+    q_values,
+    td_loss_grad,
+    unflatten,
+    with_ones,
+)
+from aqrr.learning.replay import EpisodeStager, Replay, with_states
+from aqrr.learning.streams import SeedStreams
 
 PATH_PLANNING = "aqrr/PathPlanning-v0"
 EPISODE_COLUMNS = (
@@ -317,8 +326,8 @@ def keep_freed_memory() -> None:
 
 def make_env(env_id: str, n_envs: int, scenario: str, cfg: Config):
     if env_id == PATH_PLANNING:
-        from aqrr.env import PathPlanningVectorEnv
-        from aqrr.scenarios import SCENARIOS
+        from aqrr.world.env import PathPlanningVectorEnv
+        from aqrr.world.maps import SCENARIOS
 
         if scenario not in SCENARIOS:
             raise ConfigError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
@@ -681,7 +690,7 @@ def _train_sharded(seeds, out, workers: int, dims, progress: bool, shard_args: d
     # OpenMP pool, which a plain fork of a busy parent is not).
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["aqrr.learner"])
+        ctx.set_forkserver_preload(["aqrr.learning.learner"])
     else:
         ctx = mp.get_context("spawn")
     cfg = shard_args["cfg"]

@@ -5,9 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from aqrr import geometry as g
-from aqrr import scenarios as sc
-from aqrr.scenarios import ROBOT_RADIUS, make_map
+from aqrr.world import geometry as g
+from aqrr.world import maps as sc
+from aqrr.world.maps import ROBOT_RADIUS
+from aqrr.world.scenarios import SCENARIOS, make_map
 
 SEEDS = list(range(150)) + [2**31, 2**31 + 1, 2**40 + 3]
 
@@ -99,11 +100,11 @@ def test_fixed_map_blocking_ratio():
 
 
 def test_unknown_scenario_and_missing_seed():
-    with pytest.raises(ValueError, match="allowed: fixed, random"):
+    with pytest.raises(ValueError, match="choose one of: fixed, random"):
         make_map("maze", 0)
     with pytest.raises(ValueError, match="map_seed"):
         make_map("random", None)
-    assert sc.SCENARIOS == ("fixed", "random")
+    assert tuple(SCENARIOS) == ("fixed", "random")
 
 
 def test_padded_obstacles():
@@ -117,7 +118,7 @@ def test_every_goal_disc_is_free_so_the_shortest_path_to_it_is_the_one_to_the_go
     # The report's goal-disc ratio takes the shortest path to the goal disc as the one to the goal's centre
     # less GOAL_RADIUS. That holds when no point of the disc is within the robot's radius of an obstacle or a
     # wall (the straight last GOAL_RADIUS into the centre is then always free).
-    from aqrr.env import GOAL_RADIUS
+    from aqrr.world.env import GOAL_RADIUS
 
     for m in [make_map("fixed")] + [make_map("random", s) for s in SEEDS]:
         x, y, r = m.obstacles.T

@@ -1,7 +1,7 @@
 """`aqrr bench`: throughput of the learner, measured, never asserted in a test.
 
 An agent-update is one env step plus one gradient step on a batch of 128, for one seed. The learner is timed
-through `aqrr.learner.train` itself (fixed scenario, from a fresh start), so the figure includes the env,
+through `aqrr.learning.learner.train` itself (fixed scenario, from a fresh start), so the figure includes the env,
 replay, acting and the masked lockstep; the warm-up steps before `learning_starts` are excluded by timing
 only the steps after every seed has started learning.
 """
@@ -19,8 +19,8 @@ from pathlib import Path
 
 import torch
 
-from aqrr.config import preset
-from aqrr.nets import flops_per_forward
+from aqrr.learning.nets import flops_per_forward
+from aqrr.learning.variants import preset
 
 
 def machine_info() -> dict:
@@ -125,7 +125,7 @@ def learner_timer(
     warm-up, and returns (agent-updates/s, target-cache net-rows per update): two runs from the same start,
     one `steps` longer; their difference is timed (runs are deterministic), so start-up and warm-up
     cancel."""
-    from aqrr.learner import train
+    from aqrr.learning.learner import train
 
     cfg = preset(name)
     if learning_starts is not None:
@@ -159,8 +159,8 @@ def _fixed_batch_learner(name: str, E: int, device: str, replay_fill: int):
     """A Learner for preset `name` with E seeds, all K snapshots in use and replay holding `replay_fill`
     transitions per seed (for the target cache's refresh to cover), and one fixed batch as sampling would
     give it; for timing `Learner.learn` alone."""
-    from aqrr.learner import Learner
-    from aqrr.replay import with_states
+    from aqrr.learning.learner import Learner
+    from aqrr.learning.replay import with_states
 
     cfg = preset(name)
     learner = Learner(cfg, list(range(E)), obs_dim=10, n_actions=5, device=device)
@@ -403,8 +403,8 @@ def run_bench(
     measurement, updated only between them."""
     from tqdm import tqdm
 
-    from aqrr.config import check_device
-    from aqrr.envbench import benchmark_env
+    from aqrr.commands.envbench import benchmark_env
+    from aqrr.learning.config import check_device
 
     check_device(device)
     steps = {1: 200, 10: 100, 100: 30} if quick else {1: 3000, 10: 1500, 100: 400}

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import torch
 
-from aqrr.config import preset
+from aqrr.learning.variants import preset
 
 CARTPOLE = preset("ddqn").replace(
     gamma=0.99, lr=5e-4, episodes=500, eps_decay_episodes=250, target_sync=250, max_episode_steps=500,
@@ -39,7 +39,7 @@ def greedy_returns(weights, n_seeds: int, episodes: int, seed: int) -> np.ndarra
     Sub-env j (seeded seed + j) plays training seed j // episodes; a return counts up to its episode's end."""
     import gymnasium as gym
 
-    from aqrr.nets import q_values
+    from aqrr.learning.nets import q_values
 
     env = gym.make_vec("CartPole-v1", num_envs=n_seeds * episodes, vectorization_mode="sync")
     obs, _ = env.reset(seed=seed)
@@ -64,8 +64,8 @@ def solve_cartpole(
     Each worker runs one torch thread, as the documented results were measured: float sums may round
     differently with more, and CartPole's final weights are sensitive to that. `episodes` overrides the
     budget's 500 (for a quick check of the plumbing; the verdict then says little)."""
-    from aqrr.config import ConfigError
-    from aqrr.learner import train
+    from aqrr.learning.config import ConfigError
+    from aqrr.learning.learner import train
 
     if seeds < 1 or workers < 1 or (episodes is not None and episodes < 1):
         raise ConfigError(f"seeds, episodes and workers must be > 0, got {seeds}, {episodes}, {workers}")

@@ -10,15 +10,8 @@ import numpy as np
 import pandas as pd
 import torch
 
-from aqrr.config import ConfigError, check_device
-from aqrr.nets import q_values
-
-HELD_OUT_BASE = 2**31
-"""Training maps are drawn from [0, 2**31); held-out evaluation maps are named by seeds from here on."""
-
-
-def held_out_map_seeds(count: int, base: int = HELD_OUT_BASE) -> list[int]:
-    return [base + i for i in range(count)]
+from aqrr.learning.config import ConfigError, check_device
+from aqrr.learning.nets import q_values
 
 
 @dataclass
@@ -53,15 +46,14 @@ def evaluate(
     weights: dict | None = None,
 ) -> EvalResult:
     """Run every seed's greedy policy once on each map: the fixed map, or the random maps of map_seeds."""
-    from aqrr.env import PathPlanningVectorEnv
-    from aqrr.geometry import shortest_path
-    from aqrr.scenarios import SCENARIOS, make_map
+    from aqrr.world.env import PathPlanningVectorEnv
+    from aqrr.world.geometry import shortest_path
+    from aqrr.world.scenarios import scenario as get_scenario
 
-    if scenario not in SCENARIOS:
-        raise ConfigError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
-    if scenario == "random" and not map_seeds:
-        raise ConfigError("scenario 'random' needs map seeds to evaluate on")
-    map_list = [-1] if scenario == "fixed" else [int(m) for m in map_seeds]
+    sc = get_scenario(scenario)
+    if sc.draws_map_seeds and not map_seeds:
+        raise ConfigError(f"scenario {scenario!r} needs map seeds to evaluate on")
+    map_list = [int(m) for m in map_seeds] if sc.draws_map_seeds else [-1]
     w = weights if weights is not None else load_weights(run_dir, device)
     params = [p.to(device) for p in w["params"]]
     seeds, cfg = w["seeds"], w["config"]
@@ -74,7 +66,7 @@ def evaluate(
         max_episode_steps=max_steps,
         collision_terminates=cfg["collision_terminates"],
     )
-    options = None if scenario == "fixed" else {"map_seeds": np.tile(map_list, E)}
+    options = {"map_seeds": np.tile(map_list, E)} if sc.draws_map_seeds else None
     obs, _ = env.reset(seed=0, options=options)  # the map seed fixes the map; the env seed is then unused
     running = np.ones(E * M, bool)
     result = {
@@ -108,7 +100,7 @@ def evaluate(
     radius = env.robot_radius
     shortest = {}
     for m in map_list:
-        the_map = make_map(scenario, None if m < 0 else m)
+        the_map = sc.map(None if m < 0 else m)
         shortest[m] = shortest_path(the_map.start, the_map.goal, the_map.obstacles, radius)[0]
     table = pd.DataFrame(
         {

@@ -15,8 +15,8 @@ import mmap
 import numpy as np
 import torch
 
-from aqrr.geometry import kernel
-from aqrr.nets import with_ones
+from aqrr.learning.nets import with_ones
+from aqrr.world.geometry import kernel
 
 # Fields of a batch that are views into its "states" (s and s' side by side, ones-extended).
 STATE_VIEWS = ("obs", "next_obs")
@@ -26,7 +26,7 @@ def reward_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
     """r'_t = r_t + Σ_{k=1}^{T-1-t} γ^k r_{t+k} over one episode (paper Formulas 7 and 8), float64.
 
     The backward recursion r'_t = r_t + γ r'_{t+1}, compiled: it gives scipy.signal.lfilter's sums bit for
-    bit (tested), without importing scipy.signal, which took a third of `import aqrr.learner` (2.4 of 7.7 s
+    bit (tested), without importing scipy.signal, which took a third of `import aqrr.learning.learner` (2.4 of 7.7 s
     on the AMD machine) in every train stage's kernel and worker server."""
     out = np.empty(len(rewards))
     _reward_to_go(np.asarray(rewards, np.float64), float(gamma), out)
@@ -360,7 +360,7 @@ class Replay:
 
     def sample(self, streams, rows=None, drawing=None) -> dict[str, torch.Tensor]:
         """A batch [E', B, ...] for the seeds in `rows` (None = all), by the config's selection rule, from
-        each seed's own stream in `streams` (aqrr.streams.SeedStreams). Only the seeds in `drawing` ([E]
+        each seed's own stream in `streams` (aqrr.learning.streams.SeedStreams). Only the seeds in `drawing` ([E]
         bool, None = all) draw; the other rows hold slot 0 of their seed, for the caller to discard."""
         cfg, B = self.cfg, self.cfg.batch_size
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from aqrr.geometry import kernel
+from aqrr.world.geometry import kernel
 
 _GAMMA = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)

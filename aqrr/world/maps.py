@@ -1,4 +1,5 @@
-"""The two scenarios of the paper: the ``fixed`` map (Fig. 5) and the ``random`` map generator (Fig. 8).
+"""The maps of the paper's two scenarios: the fixed map (Fig. 5) and the random map generator (Fig. 8).
+Which scenarios the study runs, and how each uses these maps, is declared in aqrr.world.scenarios.
 
 A random map is a pure function of its seed (``numpy.random.default_rng(map_seed)``), so evaluation maps can
 be named by seed. Training draws seeds in [0, 2**31); held-out evaluation uses seeds >= 2**31.
@@ -12,9 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aqrr.geometry import WORLD_SIZE, kernel, path_exists
-
-SCENARIOS = ("fixed", "random")
+from aqrr.world.geometry import WORLD_SIZE, kernel, path_exists
 
 ROBOT_RADIUS = 0.3
 MAX_OBSTACLES = 7
@@ -67,18 +66,14 @@ FIXED_MAP = Map(
 )
 
 
-def make_map(scenario: str, map_seed: int | None = None) -> Map:
-    """The map of ``scenario``; ``fixed`` ignores ``map_seed``, ``random`` needs an integer seed >= 0."""
-    if scenario == "fixed":
-        return FIXED_MAP
-    if scenario == "random":
-        if map_seed is None:
-            raise ValueError("scenario 'random' needs an integer map_seed")
-        return _random_map(int(map_seed))
-    raise ValueError(f"unknown scenario {scenario!r}; allowed: {', '.join(SCENARIOS)}")
+def random_map(map_seed: int | None) -> Map:
+    """The random map of ``map_seed``, an integer >= 0 (a pure function of it)."""
+    if map_seed is None or int(map_seed) < 0:
+        raise ValueError("a random map needs an integer map_seed >= 0")
+    return _random_map(int(map_seed))
 
 
-# Map generation: a compiled loop (aqrr.geometry.kernel) reads a map seed's uniform draws in order and
+# Map generation: a compiled loop (aqrr.world.geometry.kernel) reads a map seed's uniform draws in order and
 # proposes a candidate, which path_exists then accepts or rejects. Candidates come in batches: the rest of a
 # batch is dropped once a circle set (or a point) is complete.
 CIRCLE_BATCH = 24  # (radius, x, y) triples per batch

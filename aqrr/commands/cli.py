@@ -8,7 +8,8 @@ import os
 import sys
 from pathlib import Path
 
-from aqrr.config import PRESETS, ConfigError, preset
+from aqrr.learning.config import ConfigError
+from aqrr.learning.variants import PRESETS, preset
 
 
 class _Parser(argparse.ArgumentParser):
@@ -211,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _train(args) -> None:
-    from aqrr.learner import train
+    from aqrr.learning.learner import train
 
     cfg = preset(args.variant)
     if args.episodes is not None:
@@ -240,8 +241,9 @@ def _train(args) -> None:
 def _evaluate(args) -> None:
     import pandas as pd
 
-    from aqrr.evaluate import evaluate, held_out_map_seeds
-    from aqrr.learner import check_out
+    from aqrr.learning.learner import check_out
+    from aqrr.study.evaluate import evaluate
+    from aqrr.world.scenarios import scenario as get_scenario
 
     run_config = args.run / "config.json"
     if not run_config.exists():
@@ -256,9 +258,10 @@ def _evaluate(args) -> None:
         if args.out.is_dir():
             raise ConfigError(f"--out {args.out} is a directory; give a file name ending in .csv or .parquet")
         check_out(args.out, "--out", file=True)
-    if scenario == "fixed" and args.maps is not None:
-        raise ConfigError("--maps is for the random scenario; the fixed scenario has one map")
-    maps = held_out_map_seeds(100 if args.maps is None else args.maps)
+    sc = get_scenario(scenario)
+    if not sc.draws_map_seeds and args.maps is not None:
+        raise ConfigError(f"--maps is for scenarios that draw maps; {scenario!r} has one map")
+    maps = sc.eval_map_seeds(100 if args.maps is None else args.maps)
     result = evaluate(args.run, scenario, maps, device=args.device)
     t = result.table
     if args.out is not None:
@@ -276,7 +279,7 @@ def _evaluate(args) -> None:
 
 
 def _cartpole(args) -> int:
-    from aqrr.cartpole import solve_cartpole
+    from aqrr.commands.cartpole import solve_cartpole
 
     result = solve_cartpole(args.seeds, args.episodes, args.workers, progress=not args.quiet)
     if args.json:
@@ -307,7 +310,7 @@ def main(argv=None) -> int:
         elif args.command == "cartpole":
             return _cartpole(args)
         else:
-            from aqrr.bench import run_bench
+            from aqrr.commands.bench import run_bench
 
             run_bench(
                 quick=args.quick,
@@ -327,7 +330,7 @@ def main(argv=None) -> int:
         )
         return 130
     except Exception as err:  # one line for the user, not a traceback, for the errors we expect
-        from aqrr.learner import TrainingDiverged
+        from aqrr.learning.learner import TrainingDiverged
 
         if isinstance(err, TrainingDiverged):
             print(f"aqrr {args.command}: error: {err}; the last checkpoint is kept", file=sys.stderr)

@@ -1,4 +1,4 @@
-"""One flat config for the whole DDQN family; variants are named presets of it.
+"""One flat config for the whole DDQN family; the variants (aqrr.learning.variants) are named presets of it.
 
 Defaults are the paper's Table 1 (and §3.2 for the network). Every field the paper leaves open says so.
 """
@@ -13,12 +13,12 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from aqrr.errors import ConfigError
+
+__all__ = ["Config", "ConfigError", "check_device"]
+
 REDISTRIBUTION_MODES = ("off", "paper")
 SELECTION_MODES = ("uniform", "reward_prioritized", "classified")
-
-
-class ConfigError(ValueError):
-    """A config value outside its allowed range; the message is one line meant for the user."""
 
 
 @dataclass(frozen=True)
@@ -188,28 +188,6 @@ class Config:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
-
-
-_BASE = Config()
-
-PRESETS: dict[str, Config] = {
-    "ddqn": _BASE,
-    "ms_ddqn": _BASE.replace(n_step=3),
-    "ecms_ddqn": _BASE.replace(n_step=3, selection="classified"),
-    "avg_only": _BASE.replace(avg_k=5),
-    "redist_only": _BASE.replace(redistribution="paper"),
-    "prio_only": _BASE.replace(selection="reward_prioritized"),
-    "aqrr": _BASE.replace(avg_k=5, redistribution="paper", selection="reward_prioritized", n_step=1),
-}
-"""The study's variants. The four the paper compares are ddqn, ms_ddqn, ecms_ddqn and aqrr."""
-
-PAPER_VARIANTS = ("ddqn", "ms_ddqn", "ecms_ddqn", "aqrr")
-
-
-def preset(name: str) -> Config:
-    if name not in PRESETS:
-        raise ConfigError(f"unknown variant {name!r}; choose one of: {', '.join(PRESETS)}")
-    return PRESETS[name]
 
 
 def check_device(device: str) -> None:

@@ -1,0 +1,1 @@
+"""The command line (`aqrr ...`) and the commands behind it: bench, envbench, cartpole, smoke."""

@@ -1,0 +1,82 @@
+"""The study's scenarios, declared once. The env, training, evaluation, recordings, the report, the CLI
+and the pipeline (params.yaml's `study.scenarios`, checked by a test) all take them from `SCENARIOS`.
+
+Adding a scenario is adding one `Scenario` here: a map factory, whether episodes draw map seeds, where its
+held-out evaluation maps start, and the paper table it reproduces, if any.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from aqrr.errors import ConfigError
+from aqrr.world import maps
+
+HELD_OUT_BASE = 2**31
+"""Training maps are drawn from [0, 2**31); held-out evaluation maps are named by seeds from here on."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    title: str
+    """What the report calls it, e.g. 'the fixed map (paper Fig. 5)'."""
+    make_map: Callable[[int | None], maps.Map]
+    """The map of a map seed; a scenario that draws no map seeds ignores it."""
+    draws_map_seeds: bool
+    """Every episode draws a map seed from the sub-env's generator (a new map), or runs the one map."""
+    held_out_base: int | None
+    """First seed of the held-out evaluation maps (seed base + i for map i); None: evaluated on its map."""
+    paper_table: int | None = None
+    """The paper table this scenario reproduces (2 or 3), or None."""
+
+    def map(self, map_seed: int | None = None) -> maps.Map:
+        if self.draws_map_seeds and (map_seed is None or map_seed < 0):
+            raise ValueError(f"scenario {self.name!r} needs an integer map_seed >= 0")
+        return self.make_map(map_seed if self.draws_map_seeds else None)
+
+    def eval_map_seeds(self, count: int) -> list[int] | None:
+        """The held-out map seeds greedy evaluation uses; None where the scenario has its one map."""
+        if self.held_out_base is None:
+            return None
+        return [self.held_out_base + i for i in range(int(count))]
+
+    @property
+    def table_name(self) -> str:
+        """The stem of its results table in reports/tables: table2_fixed, or <name> with no paper table."""
+        return f"table{self.paper_table}_{self.name}" if self.paper_table else f"table_{self.name}"
+
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario(
+            "fixed",
+            "the fixed map (paper Fig. 5)",
+            lambda _seed: maps.FIXED_MAP,
+            draws_map_seeds=False,
+            held_out_base=None,
+            paper_table=2,
+        ),
+        Scenario(
+            "random",
+            "random maps (paper Fig. 8), a new map every episode",
+            maps.random_map,
+            draws_map_seeds=True,
+            held_out_base=HELD_OUT_BASE,
+            paper_table=3,
+        ),
+    )
+}
+
+
+def scenario(name: str) -> Scenario:
+    if name not in SCENARIOS:
+        raise ConfigError(f"unknown scenario {name!r}; choose one of: {', '.join(SCENARIOS)}")
+    return SCENARIOS[name]
+
+
+def make_map(name: str, map_seed: int | None = None) -> maps.Map:
+    """The map of scenario `name` for `map_seed` (ignored by a scenario with one map)."""
+    return scenario(name).map(map_seed)
