@@ -1,12 +1,14 @@
-# The study: 14 train stages (scenario x variant) and the report. `dvc repro` runs what is out of date.
+# The study: a train stage per (scenario, variant) and the report. `dvc repro` runs what is out of date.
+# The scenarios and variants come from params.yaml (study.scenarios, study.variants), which a test holds
+# equal to the registries (aqrr/world/scenarios.py, aqrr/learning/variants.py).
 # Each train stage runs notebooks/train.py through papermill (the .py is converted on the fly).
 # TQDM_MININTERVAL: one progress-bar update per 10 s, so a 10-minute stage does not store thousands of
 # progress lines in its executed notebook and HTML.
 stages:
   train:
     matrix:
-      scenario: [fixed, random]
-      variant: [ddqn, ms_ddqn, ecms_ddqn, avg_only, redist_only, prio_only, aqrr]
+      scenario: ${study.scenarios}
+      variant: ${study.variants}
     cmd: >-
       mkdir -p runs/${item.scenario} metrics &&
       jupytext --to ipynb --output - notebooks/train.py
@@ -18,23 +20,18 @@ stages:
       -p recording runs/${item.scenario}/${item.variant}.rrd
       -p metrics metrics/${item.scenario}-${item.variant}.json
       -p params_file params.yaml
-      -p eval_maps ${eval.maps} -p eval_map_base ${eval.map_seed_base}
+      -p eval_maps ${eval.maps}
       -p trace_seeds ${trace.seeds} -p trace_episodes ${trace.episodes}
     # The modules a training depends on, not all of aqrr/: editing the report code must not retrain.
     deps:
       - aqrr/__init__.py
-      - aqrr/config.py
-      - aqrr/env.py
-      - aqrr/geometry.py
-      - aqrr/scenarios.py
-      - aqrr/nets.py
-      - aqrr/replay.py
-      - aqrr/learner.py
-      - aqrr/evaluate.py
-      - aqrr/recording.py
-      - aqrr/plotting.py
-      - aqrr/stats.py
-      - aqrr/streams.py
+      - aqrr/errors.py
+      - aqrr/world
+      - aqrr/learning
+      - aqrr/study/evaluate.py
+      - aqrr/study/recording.py
+      - aqrr/study/plotting.py
+      - aqrr/study/stats.py
       - notebooks/train.py
     params:
       - study.seeds

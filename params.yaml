@@ -1,7 +1,11 @@
 # The study protocol. `dvc repro` reads it; `dvc params diff` shows what changed since the last commit.
-# Which switches each variant turns on (K, n-step, redistribution, selection) lives in aqrr.config.PRESETS.
+# Which switches each variant turns on (K, n-step, redistribution, selection) lives in the variant registry,
+# aqrr/learning/variants.py; the scenarios' maps and held-out map seeds in aqrr/world/scenarios.py.
 
 study:
+  # The registries' lists (a test holds them equal): the train stages of dvc.yaml are their product.
+  scenarios: [fixed, random]
+  variants: [ddqn, ms_ddqn, ecms_ddqn, avg_only, redist_only, prio_only, aqrr]
   seeds: 100          # trainings per (scenario, variant): seeds 0..99 (paper §4.2: 100 trainings)
   episodes: 100       # episodes per training (Table 1: maximum number of iterations)
   device: cpu
@@ -24,11 +28,11 @@ config:
   eps_decay_episodes: 90  # not in the paper: epsilon reaches its floor at episode 90 (our choice)
   # Average estimation coefficient K = 5 is set by the presets that average (avg_only, aqrr).
 
-# Greedy evaluation of the random scenario: map seeds base + i, i < maps. Training maps are drawn in
-# [0, 2**31), so these are disjoint from every training map, and the same for every variant.
+# Greedy evaluation of a scenario that draws maps: its held-out map seeds base + i, i < maps, with the base
+# in the scenario registry (random: 2**31; training maps are drawn in [0, 2**31), so these are disjoint from
+# every training map), the same for every variant.
 eval:
   maps: 100
-  map_seed_base: 2147483648   # 2**31
 
 # Training trajectories written to the rerun recordings.
 trace:

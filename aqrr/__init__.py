@@ -26,7 +26,7 @@ _register_envs()
 _LAZY = {
     "PRESETS": ("aqrr.learning.variants", "PRESETS"),
     "Config": ("aqrr.learning.config", "Config"),
-    "train": ("aqrr.learning.learner", "train"),
+    "train": ("aqrr.learning.loop", "train"),
 }
 
 

@@ -27,7 +27,9 @@ from pathlib import Path
 
 from IPython.display import Markdown, display
 
+from aqrr.learning import variants
 from aqrr.study import report
+from aqrr.world.scenarios import SCENARIOS
 
 # %% tags=["parameters"]
 runs = "runs"  # the study folder: <runs>/<scenario>/<variant>/ and <runs>/<scenario>/<variant>.ipynb
@@ -53,7 +55,8 @@ print(f"wrote {readme} in {time.time() - started:.1f} s")
 
 # %%
 tables = Path(out, "tables")
-for name in ("table2_fixed", "table3_random", "improvement_over_ddqn", "claims"):
+names = [sc.table_name for sc in SCENARIOS.values()] + [f"improvement_over_{variants.BASELINE}", "claims"]
+for name in names:
     display(Markdown(f"### {name}\n\n" + (tables / f"{name}.md").read_text()))
 
 # %% [markdown]

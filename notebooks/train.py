@@ -23,7 +23,6 @@
 
 # %%
 import json
-import shutil
 import time
 from pathlib import Path
 
@@ -32,17 +31,19 @@ import numpy as np
 import torch
 import yaml
 
-from aqrr.learning.learner import stop_worker_server, train
+from aqrr.learning.loop import train
+from aqrr.learning.rundir import RunDir
 from aqrr.learning.variants import preset
+from aqrr.learning.workers import stop_worker_server
 from aqrr.study import plotting
 from aqrr.study import recording as rec
-from aqrr.study.evaluate import evaluate, save_eval
+from aqrr.study.evaluate import evaluate
 from aqrr.study.stats import per_training
-from aqrr.world.scenarios import make_map
+from aqrr.world.scenarios import scenario as get_scenario
 
 # %% tags=["parameters"]
-scenario = "fixed"  # "fixed" or "random"
-variant = "aqrr"  # a variant name of aqrr.learning.variants.VARIANTS
+scenario = "fixed"  # a scenario of aqrr.world.scenarios.SCENARIOS
+variant = "aqrr"  # a variant of aqrr.learning.variants.VARIANTS
 seeds = 4  # number of trainings: seeds 0 .. seeds-1
 episodes = 10  # episodes per training
 device = "cpu"
@@ -52,8 +53,7 @@ out = "runs/fixed/aqrr"  # the run folder
 recording = ""  # the .rrd to write; empty: <out>.rrd
 metrics = ""  # a small DVC metrics JSON to write; empty: none
 params_file = ""  # a params.yaml whose config section overrides the preset values; empty: none
-eval_maps = 100  # random scenario: number of held-out evaluation maps
-eval_map_base = 2**31  # their seeds are eval_map_base + i: training maps are drawn in [0, 2**31)
+eval_maps = 100  # scenarios that draw maps: the number of held-out evaluation maps (seeds: the scenario's)
 trace_seeds = 3  # training trajectories of seeds 0 .. trace_seeds-1 are recorded ...
 trace_episodes = 4  # ... at this many episodes, evenly spaced from the first to the last
 
@@ -61,6 +61,8 @@ trace_episodes = 4  # ... at this many episodes, evenly spaced from the first to
 t0 = time.time()
 if int(threads):
     torch.set_num_threads(int(threads))
+sc = get_scenario(scenario)
+run_dir = RunDir(out)
 overrides = yaml.safe_load(Path(params_file).read_text()).get("config", {}) if params_file else {}
 cfg = preset(variant).replace(**overrides, episodes=int(episodes))
 seed_list = list(range(int(seeds)))
@@ -85,24 +87,22 @@ res = train(
 )
 train_s = time.time() - t0
 stop_worker_server()  # else the kernel is killed at shutdown and leaves a /tmp/pymp-* folder behind
-# The checkpoint (replay buffers included: hundreds of MB at 100 seeds) only serves to resume an interrupted
-# training. A finished stage never needs it, and DVC would cache a copy of it for every stage.
-# With several workers, out/shards/ holds each worker's own run directory and checkpoint: the merged files
-# in out/ have everything in them.
-Path(out, "checkpoint.pt").unlink(missing_ok=True)
-shutil.rmtree(Path(out, "shards"), ignore_errors=True)
+# The checkpoints (replay buffers included: hundreds of MB at 100 seeds) only serve to resume an interrupted
+# training. A finished stage never needs them, and DVC would cache a copy of them for every stage.
+run_dir.clear_checkpoints()
 episodes_df = res.episodes
 print(f"trained in {train_s:.1f} s ({res.metrics['wall_time_per_training_s']:.2f} s per training, amortised)")
 
 # %% [markdown]
 # ## Greedy evaluation on held-out maps
-# The fixed map for `fixed`; for `random`, the same `eval_maps` held-out map seeds for every variant.
+# A scenario with one map is evaluated on it; one that draws maps on the same `eval_maps` held-out map seeds
+# for every variant.
 
 # %%
 t1 = time.time()
-map_seeds = None if scenario == "fixed" else [int(eval_map_base) + i for i in range(int(eval_maps))]
+map_seeds = sc.eval_map_seeds(int(eval_maps))
 ev = evaluate(out, scenario=scenario, map_seeds=map_seeds, device=device)
-save_eval(ev.table, ev.paths, out)
+run_dir.write_eval(ev.table, ev.paths)
 eval_s = time.time() - t1
 print(ev.table[["success", "collision", "truncated", "steps", "optimality_ratio"]].mean().to_string())
 
@@ -115,14 +115,14 @@ rrd = rec.write_recording(
     recording or f"{out}.rrd",
     scenario=scenario,
     variant=variant,
-    traces=json.loads(Path(out, "traces.json").read_text()),
+    traces=run_dir.read_traces(),
     episodes=episodes_df,
     eval_table=ev.table,
     eval_paths=ev.paths,
 )
 recording_s = time.time() - t2
 stage = {"train_s": train_s, "eval_s": eval_s, "recording_s": recording_s}
-Path(out, "stage.json").write_text(json.dumps(stage, indent=2))
+run_dir.write_stage(stage)
 pt = per_training(episodes_df)
 if metrics:
     summary = {
@@ -157,10 +157,10 @@ plt.show()
 shown = list(dict.fromkeys(ev.table["map_seed"].astype(int)))[:3]
 fig, axes = plt.subplots(1, len(shown), figsize=(5 * len(shown), 5), squeeze=False)
 for ax, ms in zip(axes[0], shown, strict=True):
-    m = make_map(scenario, None if ms < 0 else ms)
+    m = sc.map(None if ms < 0 else ms)
     rows = np.flatnonzero(ev.table["map_seed"].to_numpy() == ms)
     plotting.plot_paths_on_map(
-        ax, m, {variant: ev.paths[rows[0]]}, title="fixed map" if ms < 0 else f"map {ms}"
+        ax, m, {variant: ev.paths[rows[0]]}, title=f"{scenario} map" if ms < 0 else f"map {ms}"
     )
     for i in rows[1:]:  # the other seeds, faint
         ax.plot(ev.paths[i][:, 0], ev.paths[i][:, 1], color="0.5", alpha=0.2, lw=0.7)

@@ -8,16 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from aqrr.commands.bench import (
-    gradient_step_rate,
-    host_drift_warning,
-    learner_timer,
-    matmul_profile,
-    run_bench,
-    shared_cores_warning,
-    target_verdicts,
-    update_flops,
-)
+from aqrr.commands.bench import run_bench
+from aqrr.commands.bench_flops import update_flops
+from aqrr.commands.bench_timers import gradient_step_rate, learner_timer, matmul_profile
+from aqrr.commands.bench_verdicts import host_drift_warning, shared_cores_warning, target_verdicts
 from aqrr.learning.variants import PRESETS, preset
 
 
@@ -100,7 +94,7 @@ def test_sb3_timer_leaves_no_log_folder(tmp_path, monkeypatch):
     pytest.importorskip("stable_baselines3")
     import tempfile
 
-    from aqrr.commands.bench import sb3_timer
+    from aqrr.commands.bench_timers import sb3_timer
 
     monkeypatch.delenv("SB3_LOGDIR", raising=False)
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
@@ -165,8 +159,8 @@ def test_bench_json_is_one_document_in_the_issues_shape(capsys):
 
 
 def _fake_timings(monkeypatch, rate):
-    """Replace every timing in aqrr.commands.bench by a fake: each call is logged; the k-th timing of a row reads
-    rate(preset, E, workers, k), SB3's k-th reads 10 k."""
+    """Replace every timing in aqrr.commands.bench by a fake: each call is logged; the k-th timing of a row
+    reads rate(preset, E, workers, k), SB3's k-th reads 10 k."""
     import aqrr.commands.bench as bench
     import aqrr.commands.envbench
 

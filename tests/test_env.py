@@ -1,7 +1,6 @@
 """The gymnasium env and the native vector env."""
 
 import math
-import pickle
 import warnings
 
 import gymnasium as gym
@@ -367,15 +366,20 @@ def _same_outputs(a, b):
 
 
 @pytest.mark.parametrize("scenario", ["fixed", "random"])
-def test_pickled_vector_env_continues_identically(scenario):
-    """Checkpoints pickle the vector env: a copy made mid-run steps (and autoresets) exactly like the
-    original, and its state stays independent of it."""
+def test_env_state_as_data_continues_identically(scenario, tmp_path):
+    """Checkpoints hold the vector env's state as arrays (saved and loaded as data, weights_only): a fresh env
+    given the state mid-run steps (and autoresets, drawing new maps) exactly like the original, and its
+    state stays independent of it."""
+    from aqrr.learning.rundir import RunDir
+
     env = E.PathPlanningVectorEnv(num_envs=6, scenario=scenario)
     env.reset(seed=5)
     rng = np.random.default_rng(1)
     for _ in range(30):
         env.step(rng.integers(0, 5, 6))
-    copy = pickle.loads(pickle.dumps(env))
+    RunDir(tmp_path).write_checkpoint({"env": env.state_dict()})
+    copy = E.PathPlanningVectorEnv(num_envs=6, scenario=scenario)
+    copy.load_state_dict(RunDir(tmp_path).read_checkpoint()["env"])
     for _ in range(80):
         actions = rng.integers(0, 5, 6)
         _same_outputs(env.step(actions), copy.step(actions))

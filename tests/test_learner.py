@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from aqrr.learning.config import Config
-from aqrr.learning.learner import Learner, keep_freed_memory, train
+from aqrr.learning.learner import Learner
+from aqrr.learning.loop import keep_freed_memory, train
 from aqrr.learning.nets import (
     StackedAdam,
     _weight_grad,

@@ -1,4 +1,5 @@
-"""The report's metrics on hand-made runs: last-10 means, the paper's tables, claims computed from numbers."""
+"""The report's metrics on hand-made runs: last-10 means, the paper's tables, claims computed from numbers,
+and a whole report of a tiny study whose scenario and variant are registered only for the test."""
 
 from pathlib import Path
 
@@ -6,7 +7,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from aqrr.study import report
+from aqrr.learning import variants
+from aqrr.learning.rundir import RunDir
+from aqrr.study import claims, report, tables
+from aqrr.study.stats import per_training
+from aqrr.world.scenarios import SCENARIOS
 
 
 def _episodes(seeds: int, episodes: int, ret, steps) -> pd.DataFrame:
@@ -29,7 +34,7 @@ def _episodes(seeds: int, episodes: int, ret, steps) -> pd.DataFrame:
 def test_per_training_uses_last_episodes_only():
     # Episodes 0..9 have return 0 and 100 steps; episodes 10..19 return 2*(seed+1) in 10 steps.
     ep = _episodes(3, 20, lambda s, e: 0.0 if e < 10 else 2.0 * (s + 1), lambda s, e: 100 if e < 10 else 10)
-    pt = report.per_training(ep.sample(frac=1.0, random_state=0), last=10)  # order must not matter
+    pt = per_training(ep.sample(frac=1.0, random_state=0), last=10)  # order must not matter
     np.testing.assert_allclose(pt["average_return"], [2.0, 4.0, 6.0])
     np.testing.assert_allclose(pt["average_steps"], [10.0, 10.0, 10.0])
     np.testing.assert_allclose(pt["average_reward_per_step"], [0.2, 0.4, 0.6])
@@ -40,33 +45,34 @@ def test_reward_per_step_is_mean_of_ratios():
     # Two last episodes: 1/1 and 9/9 -> mean of ratios 1.0 (mean return / mean steps would also be 1.0),
     # 1/1 and 9/3 -> (1 + 3) / 2 = 2.0, not 10 / 4 = 2.5.
     ep = _episodes(1, 2, lambda s, e: [1.0, 9.0][e], lambda s, e: [1, 3][e])
-    assert report.per_training(ep, last=2)["average_reward_per_step"].iloc[0] == pytest.approx(2.0)
+    assert per_training(ep, last=2)["average_reward_per_step"].iloc[0] == pytest.approx(2.0)
 
 
 def test_paper_tables_and_consistency():
-    paper = report.paper_tables()
+    paper = tables.paper_tables()
     assert len(paper) == 2 * 4 * 4
+    assert set(paper.variant) == set(variants.paper_variants())  # keyed by preset name, not display label
     hit = paper[(paper.scenario == "fixed") & (paper.metric == "average_return") & (paper.variant == "aqrr")]
     assert hit.value.iloc[0] == 9.337
-    assert "8 columns" in report.paper_consistency(paper)
+    assert "8 columns" in tables.paper_consistency(paper)
 
 
 def test_eval_round_trip(tmp_path):
     table = pd.DataFrame({"seed": [0, 1], "map_seed": [-1, -1], "optimality_ratio": [1.1, np.nan]})
     paths = [np.zeros((3, 2)), np.arange(10.0).reshape(5, 2)]
-    report.save_eval(table, paths, tmp_path)
-    t, p = report.load_eval(tmp_path)
+    RunDir(tmp_path).write_eval(table, paths)
+    t, p = RunDir(tmp_path).read_eval()
     pd.testing.assert_frame_equal(t, table)
     assert [x.tolist() for x in p] == [x.tolist() for x in paths]
     with pytest.raises(ValueError, match="paths"):
-        report.save_eval(table, paths[:1], tmp_path)
+        RunDir(tmp_path).write_eval(table, paths[:1])
 
 
 def _study(aqrr_gain: float) -> dict:
     rng = np.random.default_rng(0)
     study = {}
-    for s in report.SCENARIOS:
-        for v in report.VARIANTS:
+    for s in SCENARIOS:
+        for v in variants.study_variants():
             gain = aqrr_gain if v == "aqrr" else 0.0
             noise = rng.normal(0, 0.01, (30, 12))
             ep = _episodes(30, 12, lambda a, e, g=gain, n=noise: 5.0 + g + n[a, e], lambda a, e: 50)
@@ -77,23 +83,23 @@ def _study(aqrr_gain: float) -> dict:
 
 def test_claims_follow_the_numbers():
     opt = report.Options(n_resamples=500)
-    better = report.claims(_study(aqrr_gain=1.0), opt).set_index("claim")["verdict"]
+    better = claims.claims(_study(aqrr_gain=1.0), opt).set_index("claim")["verdict"]
     assert better["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "supported"
     assert better["random: AQRR-DDQN has the shortest average time (Table 3)"] == "supported"
     assert better["fixed: AQRR-DDQN improves reward per step over DDQN"] == "supported"
     # 1/5 higher reward per step is a 20% improvement: the paper's 11.43% is outside our CI.
     assert better["fixed: AQRR-DDQN improves it by about 11.43% (the paper's figure)"] == "not supported"
-    evidence = report.claims(_study(aqrr_gain=1.0), opt).set_index("claim")["evidence"]
+    evidence = claims.claims(_study(aqrr_gain=1.0), opt).set_index("claim")["evidence"]
     # The paper's own Table 2 gives 0.105 / 0.093 - 1 = 12.90%, not its text's 11.43%.
     assert evidence["fixed: AQRR-DDQN improves it by about 11.43% (the paper's figure)"].endswith(
         "(ours larger); its Tables 2/3 give 12.90%, outside it"
     )
     # Clearly worse: the other way, significantly.
-    worse = report.claims(_study(aqrr_gain=-1.0), opt).set_index("claim")["verdict"]
+    worse = claims.claims(_study(aqrr_gain=-1.0), opt).set_index("claim")["verdict"]
     assert worse["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "contradicted"
     assert worse["random: AQRR-DDQN improves reward per step over DDQN"] == "contradicted"
     # A hair worse, within the noise: the other way, but not significantly.
-    tie = report.claims(_study(aqrr_gain=-0.0005), opt).set_index("claim")["verdict"]
+    tie = claims.claims(_study(aqrr_gain=-0.0005), opt).set_index("claim")["verdict"]
     assert tie["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "not supported"
     assert tie["fixed: AQRR-DDQN improves reward per step over DDQN"] == "not supported"
 
@@ -101,10 +107,10 @@ def test_claims_follow_the_numbers():
 def test_ablation_and_improvement_tables():
     opt = report.Options(n_resamples=300)
     study = _study(aqrr_gain=1.0)
-    imp = report.improvement(study, opt).set_index(["scenario", "variant"])
+    imp = tables.improvement(study, opt).set_index(["scenario", "variant"])
     assert imp.loc[("fixed", "aqrr"), "ours_pct"] == pytest.approx(20.0, abs=0.5)
     assert imp.loc[("fixed", "ms_ddqn"), "paper_pct"] == 5.38
-    abl = report.ablation(study, opt).set_index(["scenario", "variant"])
+    abl = tables.ablation(study, opt).set_index(["scenario", "variant"])
     assert abl.loc[("both", "aqrr"), "p_better_than_ddqn"].value == 1.0
     assert np.isnan(abl.loc[("fixed", "ddqn"), "p_better_than_ddqn"].value)  # not against itself
     assert np.isnan(abl.loc[("both", "aqrr"), "iqm_reward_per_step"].value)  # two scales: not pooled
@@ -116,8 +122,8 @@ def test_ablation_and_improvement_tables():
 def test_summary_says_where_ours_and_the_papers_part():
     opt = report.Options(n_resamples=300)
     study = _study(aqrr_gain=1.0)
-    tables = {s: report.paper_comparison(study, s, opt) for s in report.SCENARIOS}
-    lines = report.summary(tables, report.ablation(study, opt))
+    results = {s: tables.paper_comparison(study, s, opt) for s in SCENARIOS}
+    lines = claims.summary(results, tables.ablation(study, opt))
     # Every return of ours is 5 (+1 for AQRR) per 10-episode mean against the paper's 8.85 to 9.52: all 8
     # paper values lie above our CIs. Steps: ours 50 against the paper's 60.63 to 94.66, all above too.
     assert lines[0].startswith("- Average return: the paper's value lies outside our 95% CI in 8 of 8")
@@ -147,15 +153,95 @@ def test_greedy_evaluation_gives_the_ratio_to_the_goal_centre_and_to_the_goal_di
         }
     )
     ev["optimality_ratio"] = np.where(ev["success"], ev["path_length"] / ev["shortest_path"], np.nan)
-    np.testing.assert_allclose(report.goal_disc_ratio(ev), [1.1, 1.2, 1.2, np.nan])
+    np.testing.assert_allclose(tables.goal_disc_ratio(ev), [1.1, 1.2, 1.2, np.nan])
     study = {
         ("random", "ddqn"): report.Run(
             "random", "ddqn", Path("."), {}, {}, _episodes(2, 1, *[lambda a, e: 1] * 2), ev
         )
     }
-    row = report.greedy_evaluation(study, report.Options(n_resamples=200)).iloc[0]
+    row = tables.greedy_evaluation(study, report.Options(n_resamples=200)).iloc[0]
     assert (row["maps"], row["episodes"]) == (2, 4)
     assert row["success_rate"].value == 0.75 and row["collision_rate"].value == 0.25
     assert row["disc_ratio_median"].value == pytest.approx(1.2)  # median of 1.1, 1.2, 1.2
     assert row["ratio_median"].value == pytest.approx(12.0 / 10.6)  # median of 11/10.6, 24/20.6, 12/10.6
     assert row["disc_ratio_median"].value > row["ratio_median"].value
+
+
+def _write_run(runs: Path, scenario: str, variant: str, gain: float, one_map: bool = True) -> None:
+    """A run directory as the train notebook leaves it: two trainings of 12 episodes, greedily evaluated."""
+    rng = np.random.default_rng(len(scenario) + len(variant))
+    noise = rng.normal(0, 0.01, (2, 12))
+    d = RunDir(runs / scenario / variant)
+    d.write_config({"scenario": scenario, "variant": variant})
+    d.write_episodes(_episodes(2, 12, lambda a, e: 5.0 + gain + noise[a, e], lambda a, e: 50))
+    d.write_metrics({"wall_time_per_training_s": 2.0 - gain})
+    d.write_stage({"train_s": 1.0, "eval_s": 0.5, "recording_s": 0.1})
+    map_seed = -1 if one_map else 7
+    path = np.array([[2.0, 2.0], [12.0, 12.0], [23.0, 23.0]])
+    d.write_eval(
+        pd.DataFrame(
+            {
+                "seed": [0, 1],
+                "map_seed": [map_seed, map_seed],
+                "success": [True, True],
+                "collision": [False, False],
+                "path_length": [30.5, 31.0],
+                "shortest_path": [30.0, 30.0],
+                "optimality_ratio": [30.5 / 30.0, 31.0 / 30.0],
+            }
+        ),
+        [path, path],
+    )
+
+
+def test_a_scenario_and_a_variant_registered_later_appear_in_the_report(tmp_path, monkeypatch):
+    from aqrr.learning.config import Config
+    from aqrr.learning.variants import VARIANTS, Variant
+    from aqrr.world import maps
+    from aqrr.world.scenarios import Scenario
+
+    maze = Scenario("maze", "a maze", lambda _seed: maps.FIXED_MAP, draws_map_seeds=False, held_out_base=None)
+    monkeypatch.setitem(SCENARIOS, "maze", maze)
+    monkeypatch.setitem(VARIANTS, "wide", Variant("wide", Config(), "wide net", "C7", "ablation"))
+    runs = tmp_path / "runs"
+    for s in ("fixed", "maze"):
+        for v, gain in (("ddqn", 0.0), ("wide", 0.5), ("aqrr", 1.0)):
+            _write_run(runs, s, v, gain)
+
+    study = report.load_study(runs)
+    # In registry order: the new variant after every other.
+    assert list(study) == [(s, v) for s in ("fixed", "maze") for v in ("ddqn", "aqrr", "wide")]
+    readme = report.write_report(runs, tmp_path / "reports", report.Options(n_resamples=50), render=False)
+    out = tmp_path / "reports"
+
+    # Its own results table, with our columns and none of the paper's (the paper has no table of it).
+    md = (out / "tables" / "table_maze.md").read_text()
+    assert "AQRR-DDQN (ours)" in md and "(paper)" not in md
+    assert "AQRR-DDQN (paper)" in (out / "tables" / "table2_fixed.md").read_text()
+    results = pd.read_csv(out / "tables" / "table_maze.csv")
+    assert results["paper"].isna().all() and results["ours"].notna().any()
+    # The new variant is in the ablation, on both scenarios and pooled.
+    abl = pd.read_csv(out / "tables" / "ablation.csv").set_index(["scenario", "variant"])
+    for s in ("fixed", "maze", tables.POOLED):
+        assert abl.loc[(s, "wide"), "p_better_than_ddqn"] == 1.0
+    assert abl.loc[("maze", "aqrr"), "average_reward_per_step"] == pytest.approx(0.12, abs=1e-3)
+    imp = pd.read_csv(out / "tables" / "improvement_over_ddqn.csv").set_index(["scenario", "variant"])
+    assert imp.loc[("maze", "aqrr"), "ours_pct"] == pytest.approx(20.0, abs=0.5)
+    assert np.isnan(imp.loc[("maze", "aqrr"), "paper_pct"])
+    ev = pd.read_csv(out / "tables" / "greedy_evaluation.csv")
+    assert list(zip(ev.scenario, ev.variant, strict=True)) == list(study)
+    verdicts = pd.read_csv(out / "tables" / "claims.csv").set_index("claim")["verdict"]
+    assert verdicts["maze: AQRR-DDQN has the shortest average time"] == "supported"
+    assert verdicts["fixed: AQRR-DDQN has the shortest average time (Table 2)"] == "supported"
+    assert not any("maze" in c and "paper's figure" in c for c in verdicts.index)
+    # Its figures, and README.md showing all of it.
+    for name in ("learning_curves", "learning_curves_ablation", "paths"):
+        assert (out / "figures" / f"{name}_maze.png").exists()
+    assert (out / "figures" / "paths_maze_all_seeds.png").exists()
+    text = readme.read_text()
+    assert "### Table 2: fixed scenario" in text and "### maze scenario" in text
+    assert "Greedy paths on the maze map (training seed 0, fixed in advance, and all seeds):" in text
+    assert "![paths_maze_all_seeds](figures/paths_maze_all_seeds.png)" in text
+    assert "held-out random maps (as Fig. 10; training seed 0):\n\n(no data)" in text  # no random runs
+    assert "| maze       | wide      |" in text
+    assert "the mean over the three scenarios" in text

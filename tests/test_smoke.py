@@ -1,4 +1,5 @@
-"""The pipeline at smoke size: `python -m aqrr.commands.smoke` runs every train stage and the report (dvc repro)."""
+"""The pipeline at smoke size: `python -m aqrr.commands.smoke` runs every train stage and the report
+(dvc repro)."""
 
 import os
 import subprocess

@@ -16,8 +16,10 @@ import torch
 
 from aqrr.commands.cli import main
 from aqrr.learning.config import ConfigError
-from aqrr.learning.learner import StoppedEarly, TrainingDiverged, stop_worker_server, train
+from aqrr.learning.learner import TrainingDiverged
+from aqrr.learning.loop import StoppedEarly, train
 from aqrr.learning.variants import PRESETS, preset
+from aqrr.learning.workers import stop_worker_server
 from aqrr.study.evaluate import evaluate
 from aqrr.world.scenarios import SCENARIOS
 
@@ -76,8 +78,9 @@ def test_same_seeds_same_run_different_seeds_differ():
 
 @pytest.mark.parametrize("name", ["aqrr", "ecms_ddqn", "ms_ddqn"])
 def test_a_seed_trains_the_same_alone_as_in_a_batch(name):
-    """Every random choice comes from the seed's own stream (aqrr.learning.streams), so seed 3's whole training,
-    learning included, must not depend on which seeds share its batch, nor on where it sits in it."""
+    """Every random choice comes from the seed's own stream (aqrr.learning.streams), so seed 3's whole
+    training, learning included, must not depend on which seeds share its batch, nor on where it sits in
+    it."""
     cfg = preset(name).replace(episodes=25, **SMALL)
     alone = train(cfg, [3], scenario="random", progress=False)
     batch = train(cfg, [4, 3, 0], scenario="random", progress=False)
@@ -111,7 +114,7 @@ import sys
 import torch
 torch.set_num_threads(1)
 from aqrr.learning.variants import preset
-from aqrr.learning.learner import train
+from aqrr.learning.loop import train
 cfg = preset("aqrr").replace(episodes=20, checkpoint_every=2, **{small!r})
 train(cfg, [0, 1, 2], scenario="random", out=sys.argv[1], progress=False, resume=sys.argv[2] == "1")
 """
@@ -298,7 +301,7 @@ def _two_workers_on_a_failing_env(env_id: str, timeout: int) -> subprocess.Compl
     process with two workers; its stdout is the RuntimeError's message."""
     code = (
         "from aqrr.learning.variants import preset\n"
-        "from aqrr.learning.learner import train\n"
+        "from aqrr.learning.loop import train\n"
         "try:\n"
         "    train(preset('ddqn').replace(episodes=100_000), [0, 1],"
         f" env_id='crashing_env:{env_id}', progress=False, workers=2)\n"
@@ -325,7 +328,7 @@ def test_a_failing_worker_leaves_no_leaked_semaphore_behind():
     the semaphore tqdm had made in it."""
     code = (
         "from aqrr.learning.variants import preset\n"
-        "from aqrr.learning.learner import TrainingDiverged, train\n"
+        "from aqrr.learning.learner import TrainingDiverged\nfrom aqrr.learning.loop import train\n"
         "cfg = preset('ddqn').replace(lr=1e12, episodes=50, learning_starts=32, batch_size=32,"
         " max_episode_steps=100)\n"
         "try:\n"
@@ -382,7 +385,7 @@ def test_evaluate_cli_on_a_broken_run_or_out_exits_2_in_one_line(tmp_path, capsy
     # --maps has no meaning on the one fixed map: refused, not ignored (the run's scenario is fixed here).
     assert main(["evaluate", str(run), "--maps", "5"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "--maps is for the random scenario" in err and len(err.splitlines()) == 1
+    assert "--maps is for scenarios that draw maps" in err and len(err.splitlines()) == 1
 
 
 def test_evaluate_cli_writes_null_for_an_undefined_ratio(tmp_path, capsys):

@@ -65,7 +65,7 @@ def solve_cartpole(
     differently with more, and CartPole's final weights are sensitive to that. `episodes` overrides the
     budget's 500 (for a quick check of the plumbing; the verdict then says little)."""
     from aqrr.learning.config import ConfigError
-    from aqrr.learning.learner import train
+    from aqrr.learning.loop import train
 
     if seeds < 1 or workers < 1 or (episodes is not None and episodes < 1):
         raise ConfigError(f"seeds, episodes and workers must be > 0, got {seeds}, {episodes}, {workers}")

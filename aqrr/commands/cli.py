@@ -79,8 +79,13 @@ def build_parser() -> argparse.ArgumentParser:
         "each of its workers runs one thread, as its documented results were measured",
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
 
-    t = sub.add_parser(
+
+def _add_train(sub) -> None:
+    p = sub.add_parser(
         "train",
         help="train one variant on one scenario, all seeds at once",
         description="Train --seeds N seeds (--seed-offset .. --seed-offset + N - 1) of one variant in "
@@ -89,29 +94,29 @@ def build_parser() -> argparse.ArgumentParser:
         "there. With --workers N the seeds are split over N processes, each with its run directory and "
         "checkpoint under --out/shards/; the result is the same for any N.",
     )
-    t.add_argument("--variant", default="aqrr", help=f"preset: {', '.join(PRESETS)} (default aqrr)")
-    t.add_argument("--scenario", default="fixed", help="fixed or random (default fixed)")
-    t.add_argument(
+    p.add_argument("--variant", default="aqrr", help=f"preset: {', '.join(PRESETS)} (default aqrr)")
+    p.add_argument("--scenario", default="fixed", help="fixed or random (default fixed)")
+    p.add_argument(
         "--seeds", type=_positive, default=1, help="number of seeds, from --seed-offset on (default 1)"
     )
-    t.add_argument("--seed-offset", type=int, default=0, help="first seed (default 0)")
-    t.add_argument(
+    p.add_argument("--seed-offset", type=int, default=0, help="first seed (default 0)")
+    p.add_argument(
         "--episodes", type=_positive, default=None, help="episodes per seed (default: the preset's, 100)"
     )
-    t.add_argument("--out", required=True, type=Path, help="run directory")
-    t.add_argument("--device", default="cpu", help="cpu (default) or cuda")
-    t.add_argument(
+    p.add_argument("--out", required=True, type=Path, help="run directory")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument(
         "--resume",
         action="store_true",
         help="continue from the checkpoint(s) in --out if there are any (same --workers as before)",
     )
-    t.add_argument(
+    p.add_argument(
         "--workers",
         type=_positive,
         default=1,
         help="processes to split the seeds over, e.g. one per core (default 1); same result for any N",
     )
-    t.add_argument(
+    p.add_argument(
         "--set",
         dest="overrides",
         action="append",
@@ -120,41 +125,47 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FIELD=VALUE",
         help="override a config field, e.g. --set gamma=0.9 (repeatable)",
     )
-    t.add_argument(
+    p.add_argument(
         "--trace-seeds",
         type=int,
         nargs="*",
         default=[0],
         help="seeds whose trajectories are kept (default 0)",
     )
-    t.add_argument(
+    p.add_argument(
         "--trace-episodes",
         type=int,
         nargs="*",
         default=None,
         help="episodes whose trajectories are kept (default: first, quarter, half, last)",
     )
-    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=_train)
 
-    e = sub.add_parser(
+
+def _add_evaluate(sub) -> None:
+    p = sub.add_parser(
         "evaluate",
         help="greedy evaluation of a trained run",
         description="Run every seed's greedy policy of a run on the fixed map or on held-out "
         "random maps (seeds 2**31 + i, disjoint from training maps). Prints a summary; "
         "--out writes the per-(seed, map) table as CSV or parquet.",
     )
-    e.add_argument("run", type=Path, help="run directory written by `aqrr train`")
-    e.add_argument("--scenario", default=None, help="fixed or random (default: the run's)")
-    e.add_argument(
+    p.add_argument("run", type=Path, help="run directory written by `aqrr train`")
+    p.add_argument("--scenario", default=None, help="fixed or random (default: the run's)")
+    p.add_argument(
         "--maps",
         type=_positive,
         default=None,
         help="held-out random maps, for the random scenario only (default 100)",
     )
-    e.add_argument("--device", default="cpu", help="cpu (default) or cuda")
-    e.add_argument("--out", type=Path, default=None, help="write the table here (.csv or .parquet)")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--out", type=Path, default=None, help="write the table here (.csv or .parquet)")
+    p.set_defaults(handler=_evaluate)
 
-    b = sub.add_parser(
+
+def _add_bench(sub) -> None:
+    p = sub.add_parser(
         "bench",
         help="throughput benchmark (agent-updates/s, FLOP utilisation, env steps/s)",
         description="Measures agent-updates/s (one env step + one gradient step on a batch) "
@@ -173,21 +184,24 @@ def build_parser() -> argparse.ArgumentParser:
         "FLOP utilisation), met or missed, by the medians and by the rounds' median; a --quick run or one "
         "that warned is marked not to be counted.",
     )
-    b.add_argument("--quick", action="store_true", help="fewer steps, one timing each: about a minute")
-    b.add_argument("--json", action="store_true", help="print the results as JSON")
-    b.add_argument("--quiet", action="store_true", help="no progress bar (it is on stderr, --json or not)")
-    b.add_argument("--device", default="cpu", help="cpu (default) or cuda")
-    b.add_argument(
+    p.add_argument("--quick", action="store_true", help="fewer steps, one timing each: about a minute")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (it is on stderr, --json or not)")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument(
         "--seeds", type=_positive, nargs="*", default=[1, 10, 100], help="E values (default 1 10 100)"
     )
-    b.add_argument(
+    p.add_argument(
         "--workers",
         type=_positive,
         default=os.cpu_count() or 1,
         help="worker processes for the second E > 1 measurement (default: the CPU count)",
     )
+    p.set_defaults(handler=_bench)
 
-    c = sub.add_parser(
+
+def _add_cartpole(sub) -> None:
+    p = sub.add_parser(
         "cartpole",
         help="show ddqn solving CartPole-v1 (several minutes)",
         description="Train the ddqn preset on CartPole-v1 through gymnasium.make_vec with the budget of "
@@ -196,23 +210,23 @@ def build_parser() -> argparse.ArgumentParser:
         "median over the seeds is at least 475 (gymnasium's threshold). Exit code 0 when solved, 1 when not. "
         "One torch thread per worker, as the documented results were measured.",
     )
-    c.add_argument("--seeds", type=_positive, default=8, help="training seeds 0 .. N-1 (default 8)")
-    c.add_argument(
+    p.add_argument("--seeds", type=_positive, default=8, help="training seeds 0 .. N-1 (default 8)")
+    p.add_argument(
         "--episodes",
         type=_positive,
         default=None,
         help="episodes per seed (default: the budget's 500; fewer only checks the plumbing)",
     )
-    c.add_argument(
+    p.add_argument(
         "--workers", type=_positive, default=2, help="processes to split the seeds over (default 2)"
     )
-    c.add_argument("--json", action="store_true", help="print the result as JSON")
-    c.add_argument("--quiet", action="store_true", help="no progress bar")
-    return parser
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=_cartpole)
 
 
 def _train(args) -> None:
-    from aqrr.learning.learner import train
+    from aqrr.learning.loop import train
 
     cfg = preset(args.variant)
     if args.episodes is not None:
@@ -241,7 +255,7 @@ def _train(args) -> None:
 def _evaluate(args) -> None:
     import pandas as pd
 
-    from aqrr.learning.learner import check_out
+    from aqrr.learning.loop import check_out
     from aqrr.study.evaluate import evaluate
     from aqrr.world.scenarios import scenario as get_scenario
 
@@ -278,6 +292,19 @@ def _evaluate(args) -> None:
     print(json.dumps(summary, indent=2))
 
 
+def _bench(args) -> None:
+    from aqrr.commands.bench import run_bench
+
+    run_bench(
+        quick=args.quick,
+        as_json=args.json,
+        device=args.device,
+        seeds=args.seeds,
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+
+
 def _cartpole(args) -> int:
     from aqrr.commands.cartpole import solve_cartpole
 
@@ -296,6 +323,11 @@ def _cartpole(args) -> int:
     return 0 if result["solved"] else 1
 
 
+SUBCOMMANDS = (_add_train, _add_evaluate, _add_bench, _add_cartpole)
+"""Each adds one subcommand to `aqrr`'s parser, in the order --help lists them, and names the function that
+runs it (`handler`, which returns the exit code, or None for 0)."""
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.threads is not None:
@@ -303,23 +335,7 @@ def main(argv=None) -> int:
 
         torch.set_num_threads(args.threads)
     try:
-        if args.command == "train":
-            _train(args)
-        elif args.command == "evaluate":
-            _evaluate(args)
-        elif args.command == "cartpole":
-            return _cartpole(args)
-        else:
-            from aqrr.commands.bench import run_bench
-
-            run_bench(
-                quick=args.quick,
-                as_json=args.json,
-                device=args.device,
-                seeds=args.seeds,
-                workers=args.workers,
-                progress=not args.quiet,
-            )
+        code = args.handler(args)
     except ConfigError as err:
         print(f"aqrr {args.command}: error: {err}", file=sys.stderr)
         return 2
@@ -336,7 +352,7 @@ def main(argv=None) -> int:
             print(f"aqrr {args.command}: error: {err}; the last checkpoint is kept", file=sys.stderr)
             return 1
         raise
-    return 0
+    return 0 if code is None else code
 
 
 if __name__ == "__main__":

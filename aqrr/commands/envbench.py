@@ -7,7 +7,9 @@ import time
 
 import numpy as np
 
+from aqrr.world import maps
 from aqrr.world.env import PathPlanningVectorEnv
+from aqrr.world.scenarios import SCENARIOS
 
 
 def benchmark_env(

@@ -26,8 +26,8 @@ def reward_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
     """r'_t = r_t + Σ_{k=1}^{T-1-t} γ^k r_{t+k} over one episode (paper Formulas 7 and 8), float64.
 
     The backward recursion r'_t = r_t + γ r'_{t+1}, compiled: it gives scipy.signal.lfilter's sums bit for
-    bit (tested), without importing scipy.signal, which took a third of `import aqrr.learning.learner` (2.4 of 7.7 s
-    on the AMD machine) in every train stage's kernel and worker server."""
+    bit (tested), without importing scipy.signal, which took a third of the learner's import time in every
+    train stage's kernel and worker server."""
     out = np.empty(len(rewards))
     _reward_to_go(np.asarray(rewards, np.float64), float(gamma), out)
     return out
@@ -149,8 +149,9 @@ class Ring:
 
     `record` [E, capacity, F] holds, per transition, the reward, the action, the discount, s and s' side by
     side each with a constant 1 appended (the input `nets.forward` takes), and with `next_q_shape` (K, A) the
-    target cache: the Q-values of s' under the learner's K target snapshots, which the learner writes (see
-    Learner.store and Learner._sync; `add` leaves them alone). `data` and `states` are views of its columns.
+    target cache: the Q-values of s' under the learner's K target snapshots (`cache_new` for new rows,
+    Replay.refresh_cache when a snapshot is taken; `add` leaves them alone). `data` and `states` are views
+    of its columns.
 
     Why one row: a batch reads transitions at random, and each random read costs its own cache misses; one
     200-byte row (`aqrr`) has fewer of them than its fields stored apart. A batch's gather from a full buffer
@@ -201,6 +202,21 @@ class Ring:
         self.ptr = (self.ptr + counts) % self.capacity
         self.size = np.minimum(self.size + counts, self.capacity)
         return e, slot
+
+    @torch.no_grad()
+    def cache_new(self, e: np.ndarray, slot: np.ndarray, snapshot_q) -> int:
+        """Fill the target cache of the (seed, slot) pairs just written (seed-major), by `snapshot_q` (see
+        Replay.add). Returns the net-rows computed."""
+        seeds, start, counts = np.unique(e, return_index=True, return_counts=True)
+        # [seeds, most written by one seed]; a seed with fewer repeats its last slot (same value, same place).
+        pos = start[:, None] + np.minimum(np.arange(counts.max())[None, :], counts[:, None] - 1)
+        device = self.record.device
+        seeds_t = torch.from_numpy(seeds).to(device)
+        slots_t = torch.from_numpy(slot[pos]).to(device)
+        x = self.data["next_obs"][seeds_t[:, None], slots_t]
+        rows = None if len(seeds) == len(self.ptr) else seeds_t  # all seeds: no copy of their snapshots
+        self.data["next_q"][seeds_t[:, None], slots_t] = snapshot_q(x, rows).transpose(1, 2)
+        return self.data["next_q"].shape[2] * len(e)
 
     def uniform(self, u: torch.Tensor, rows=None) -> torch.Tensor:
         """[E', n] slots drawn uniformly with replacement from the stored transitions of each seed in `rows`
@@ -340,17 +356,40 @@ class Replay:
     def size(self) -> np.ndarray:
         return sum(p.size for p in self.pools)
 
-    def add(
-        self, e_idx: np.ndarray, batch: dict[str, np.ndarray]
-    ) -> list[tuple[Ring, np.ndarray, np.ndarray]]:
-        """Store transitions; returns (pool, seeds, slots) of what each pool wrote."""
+    def add(self, e_idx: np.ndarray, batch: dict[str, np.ndarray], snapshot_q=None) -> int:
+        """Store transitions (seed-major e_idx). With the target cache, `snapshot_q(next_obs, rows)` gives
+        the Q-values [E', K, n, A] of next_obs [E', n, D] under the K snapshots of the seeds in `rows` (None:
+        all), which fill the new rows' cache. Returns the net-rows computed for it (one row through one
+        snapshot counts 1)."""
         if not self.classified:
-            return [(self.pools[0], *self.pools[0].add(e_idx, batch))]
-        written = []
-        for pool, want in zip(self.pools, (True, False), strict=True):
-            sel = batch["obstacle"] == want
-            written.append((pool, *pool.add(e_idx[sel], {k: v[sel] for k, v in batch.items()})))
-        return written
+            written = [(self.pools[0], *self.pools[0].add(e_idx, batch))]
+        else:
+            written = []
+            for pool, want in zip(self.pools, (True, False), strict=True):
+                sel = batch["obstacle"] == want
+                written.append((pool, *pool.add(e_idx[sel], {k: v[sel] for k, v in batch.items()})))
+        rows = 0
+        if snapshot_q is not None:
+            for ring, e, slot in written:
+                if len(e):
+                    rows += ring.cache_new(e, slot, snapshot_q)
+        return rows
+
+    @torch.no_grad()
+    def refresh_cache(self, e: torch.Tensor, k: torch.Tensor, q_of, block: int = 2048) -> int:
+        """Snapshot k[i] of seed e[i] is new: `q_of(x1)` [E', n, A] gives its Q-values for the ones-extended
+        next states x1 [E', n, D + 1] of those seeds; refresh the cache over everything they have stored.
+        Returns the net-rows computed."""
+        rows = 0
+        for ring in self.pools:
+            size = ring.size[e.cpu().numpy()]
+            n = int(size.max())
+            rows += int(size.sum())
+            for lo in range(0, n, block):
+                slots = torch.arange(lo, min(lo + block, n), device=ring.record.device)
+                x1 = ring.states[e[:, None], slots, 1]  # s', ones-extended as stored
+                ring.data["next_q"][e[:, None], slots, k[:, None]] = q_of(x1)
+        return rows
 
     def obstacle_share(self) -> torch.Tensor:
         """ECMS rule (our reading of 'updated through the training loss'): the obstacle pool's share of a
@@ -360,8 +399,8 @@ class Replay:
 
     def sample(self, streams, rows=None, drawing=None) -> dict[str, torch.Tensor]:
         """A batch [E', B, ...] for the seeds in `rows` (None = all), by the config's selection rule, from
-        each seed's own stream in `streams` (aqrr.learning.streams.SeedStreams). Only the seeds in `drawing` ([E]
-        bool, None = all) draw; the other rows hold slot 0 of their seed, for the caller to discard."""
+        each seed's own stream in `streams` (aqrr.learning.streams.SeedStreams). Only the seeds in `drawing`
+        ([E] bool, None = all) draw; the other rows hold slot 0 of their seed, for the caller to discard."""
         cfg, B = self.cfg, self.cfg.batch_size
 
         def draw(n: int) -> torch.Tensor:

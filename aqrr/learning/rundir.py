@@ -5,7 +5,7 @@
     weights.pt         every seed's final online network (tensors and plain values only)
     traces.json        positions of the traced (seed, episode) pairs
     metrics.json       the run's summary figures
-    checkpoint.pt      the resumable state (tensors, arrays and plain values only); removed by a finished stage
+    checkpoint.pt      the resumable state (tensors, arrays, plain values); a finished stage removes it
     shards/<k>/        worker k's own run directory, when the seeds were split over processes
     eval.parquet       greedy evaluation, one row per (seed, map)
     eval_paths.npz     the evaluation's paths, rows aligned with eval.parquet
@@ -56,8 +56,10 @@ def _load_torch(path: Path, what: str, device) -> object:
     try:
         return torch.load(path, weights_only=True, map_location=device)
     except Exception as err:  # a foreign, truncated or code-carrying file: one line, not a traceback
-        reason = "it holds objects other than tensors and plain values" if "Weights only" in str(err) else (
-            type(err).__name__
+        reason = (
+            "it holds objects other than tensors and plain values"
+            if "Weights only" in str(err)
+            else (type(err).__name__)
         )
         raise ConfigError(f"{path} is not {what} of aqrr train ({reason}); refused") from None
 
@@ -139,7 +141,13 @@ class RunDir:
         return pd.read_parquet(self.path / EPISODES)
 
     def write_weights(self, seeds, config: dict, obs_dim: int, n_actions: int, params) -> None:
-        weights = {"seeds": seeds, "config": config, "obs_dim": obs_dim, "n_actions": n_actions, "params": params}
+        weights = {
+            "seeds": seeds,
+            "config": config,
+            "obs_dim": obs_dim,
+            "n_actions": n_actions,
+            "params": params,
+        }
         self._write(WEIGHTS, lambda p: torch.save(weights, p))
 
     def read_weights(self, device="cpu") -> dict:

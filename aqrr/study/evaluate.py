@@ -12,6 +12,7 @@ import torch
 
 from aqrr.learning.config import ConfigError, check_device
 from aqrr.learning.nets import q_values
+from aqrr.learning.rundir import RunDir
 
 
 @dataclass
@@ -24,17 +25,9 @@ class EvalResult:
 
 
 def load_weights(run_dir: str | Path, device="cpu") -> dict:
-    path = Path(run_dir) / "weights.pt"
-    if not path.exists():
-        raise ConfigError(f"no weights.pt in {run_dir}: train first (aqrr train --out {run_dir})")
+    """A run's final networks, loaded as data (RunDir.read_weights)."""
     check_device(str(device))
-    try:
-        w = torch.load(path, weights_only=False, map_location=device)
-    except Exception as err:  # a truncated or foreign file: say which, not a traceback
-        raise ConfigError(f"{path} is not a weights file of aqrr train ({type(err).__name__})") from None
-    if not isinstance(w, dict) or not {"params", "seeds", "config"} <= set(w):
-        raise ConfigError(f"{path} is not a weights file of aqrr train (no params, seeds and config)")
-    return w
+    return RunDir(run_dir).read_weights(device)
 
 
 def evaluate(
@@ -114,24 +107,3 @@ def evaluate(
     ratio = table["path_length"] / table["shortest_path"]
     table["optimality_ratio"] = np.where(table["success"], ratio, math.nan)
     return EvalResult(table, paths)
-
-
-def save_eval(table: pd.DataFrame, paths, run_dir: str | Path) -> None:
-    """Write a greedy evaluation beside a run: eval.parquet and eval_paths.npz (rows aligned)."""
-    run_dir = Path(run_dir)
-    if len(table) != len(paths):
-        raise ValueError(f"{len(table)} evaluation rows but {len(paths)} paths")
-    table.reset_index(drop=True).to_parquet(run_dir / "eval.parquet")
-    paths = [np.asarray(p, dtype=np.float32).reshape(-1, 2) for p in paths]
-    # One flat array plus offsets: loads in one read, whatever the number of paths.
-    offsets = np.cumsum([0] + [len(p) for p in paths])
-    flat = np.concatenate(paths) if paths else np.zeros((0, 2), np.float32)
-    np.savez_compressed(run_dir / "eval_paths.npz", positions=flat, offsets=offsets)
-
-
-def load_eval(run_dir: str | Path) -> tuple[pd.DataFrame, list[np.ndarray]]:
-    run_dir = Path(run_dir)
-    table = pd.read_parquet(run_dir / "eval.parquet")
-    with np.load(run_dir / "eval_paths.npz") as z:
-        flat, off = z["positions"], z["offsets"]
-    return table, [flat[a:b] for a, b in zip(off[:-1], off[1:], strict=True)]

@@ -1,6 +1,7 @@
-"""The study's figures: learning curves and paths on maps (the train notebook's and the report's).
+"""The figures the train notebook and the report share: learning curves and paths on a map, drawn onto a
+given axis (the report's own figures of a whole study are in aqrr.study.figures).
 
-Only the object-oriented matplotlib API is used, as in aqrr.world.render.
+Only the object-oriented matplotlib API is used on the axes, as in aqrr.world.render.
 """
 
 from __future__ import annotations
@@ -8,8 +9,6 @@ from __future__ import annotations
 import numpy as np
 
 from aqrr.learning import variants
-
-# --- study figures (shared by the train notebook and the report) -------------------------------------
 
 
 def plot_learning_curves(ax, runs: dict, seed: int = 0, n_resamples: int = 2000):
@@ -40,7 +39,7 @@ def shortest(m) -> tuple[float, np.ndarray]:
 
 def plot_paths_on_map(ax, m, paths: dict[str, np.ndarray], title: str | None = None):
     """One map, one path per variant, and the exact shortest path (dashed black)."""
-    from aqrr.study.plotting import draw_map, draw_paths
+    from aqrr.world.render import draw_map, draw_paths
 
     draw_map(ax, m)
     length, wp = shortest(m)
@@ -54,3 +53,6 @@ def plot_paths_on_map(ax, m, paths: dict[str, np.ndarray], title: str | None = N
     if title:
         ax.set_title(title, fontsize=9)
     return ax
+
+
+# --- the report's figures ----------------------------------------------------------------------------

@@ -2,11 +2,11 @@
 
 Entity layout (each root gets its own 2D view in the viewer):
 
-    train/map/{obstacles,start,goal}                 static; fixed scenario (random: under each episode)
+    train/map/{obstacles,start,goal}                 static; a one-map scenario (else under each episode)
     train/seed_000/episode_024/robot                 one point per step, timelines global_step/episode/step
     train/seed_000/episode_024/path                  the finished path, logged once when the episode ends
-    eval/map_fixed/map/...                           static map of each greedy-evaluation map
-    eval/map_fixed/seed_000                          static final greedy path of every seed
+    eval/map_fixed/map/...                           static map of each greedy-evaluation map (map_<seed>
+    eval/map_fixed/seed_000                          on maps drawn by seed); static final greedy paths
     curves/return/{mean,seed_000,...}, curves/epsilon scalars on the episode timeline
 
 Each traced episode has its own entity path, so a dataframe view indexed by ``step`` never collapses two
@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 import rerun as rr
 
-FIXED = -1  # map_seed of the fixed map in evaluation tables
+FIXED = -1  # map_seed of a one-map scenario's map in evaluation tables
 OBSTACLE_COLOR = [120, 120, 120]
 START_COLOR = [230, 190, 40]  # the paper draws the start yellow and the goal red
 GOAL_COLOR = [220, 40, 40]
@@ -95,8 +95,8 @@ def write_recording(
 
     ``traces`` is the learner's traces.json, ``episodes`` its per-episode table, ``eval_table``/``eval_paths``
     the greedy evaluation (rows aligned). ``get_map(scenario, map_seed)`` gives an evaluation map (default:
-    ``aqrr.world.maps.make_map``). Only the first ``eval_maps_logged`` evaluation maps are logged (None: all):
-    a hundred maps of a hundred overlaid paths each is more than a viewer can show usefully.
+    ``aqrr.world.scenarios.make_map``). Only the first ``eval_maps_logged`` evaluation maps are logged (None:
+    all): a hundred maps of a hundred overlaid paths each is more than a viewer can show usefully.
     """
     if len(eval_table) != len(eval_paths):
         raise ValueError(f"eval_table has {len(eval_table)} rows but eval_paths has {len(eval_paths)} paths")
@@ -106,7 +106,9 @@ def write_recording(
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream("aqrr", recording_id=f"aqrr-{scenario}-{variant}")
     rec.save(path)
-    fixed = scenario == "fixed"
+    from aqrr.world.scenarios import scenario as get_scenario
+
+    fixed = not get_scenario(scenario).draws_map_seeds  # one map for every episode: logged once
 
     if fixed and traces:
         t = traces[0]
@@ -118,7 +120,7 @@ def write_recording(
     if eval_maps_logged is not None:
         map_seeds = map_seeds[:eval_maps_logged]
     for map_seed in map_seeds:
-        root = "eval/map_fixed" if map_seed == FIXED else f"eval/map_{map_seed}"
+        root = f"eval/map_{scenario}" if map_seed == FIXED else f"eval/map_{map_seed}"
         m = get_map(scenario, None if map_seed == FIXED else map_seed)
         _log_map(rec, f"{root}/map", m.obstacles, m.start, m.goal)
         rows = np.flatnonzero(eval_table["map_seed"].to_numpy() == map_seed)

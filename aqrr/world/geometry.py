@@ -282,7 +282,17 @@ def shortest_path(start, goal, obstacles, clearance=0.0, size=WORLD_SIZE, arc_st
     for a, b, w in zip(u.tolist(), v.tolist(), seg_len.tolist(), strict=True):
         adj[a].append((b, w, 0))
         adj[b].append((a, w, 0))
-    # Arc k >= 1 is arcs[k] = (circle, ccw start angle, ccw delta, from node, to node); its edge id is -k.
+    arcs = _add_arcs(adj, node_circle, node_angle, c, R, lo, hi)
+    dist, prev = _dijkstra(adj)
+    if not math.isfinite(dist[1]):
+        return none
+    xy = np.concatenate([[start, goal], P, Q])
+    return dist[1], _waypoints(prev, xy, arcs, c, R, math.radians(arc_step_deg))
+
+
+def _add_arcs(adj, node_circle, node_angle, c, R, lo, hi) -> list:
+    """Add to `adj` the free arcs between neighbouring nodes on each circle. Arc k >= 1 is arcs[k] = (circle,
+    ccw start angle, ccw delta, from node, to node); its edge id is -k."""
     arcs = [None]
     blockers = _arc_blockers(c, R, lo, hi)
     for k in range(len(R)):
@@ -302,9 +312,14 @@ def shortest_path(start, goal, obstacles, clearance=0.0, size=WORLD_SIZE, arc_st
             w = float(R[k] * delta[s])
             adj[a].append((b, w, -(len(arcs) - 1)))
             adj[b].append((a, w, -(len(arcs) - 1)))
+    return arcs
 
-    dist = [math.inf] * n_nodes
-    prev = [(-1, 0)] * n_nodes
+
+def _dijkstra(adj) -> tuple[list[float], list[tuple[int, int]]]:
+    """Distances from node 0 over the graph `adj` (lists of (neighbour, length, edge)), stopping at node 1,
+    and each reached node's (previous node, edge)."""
+    dist = [math.inf] * len(adj)
+    prev = [(-1, 0)] * len(adj)
     dist[0] = 0.0
     heap = [(0.0, 0)]
     while heap:
@@ -319,10 +334,12 @@ def shortest_path(start, goal, obstacles, clearance=0.0, size=WORLD_SIZE, arc_st
                 dist[b] = nd
                 prev[b] = (a, e)
                 heapq.heappush(heap, (nd, b))
-    if not math.isfinite(dist[1]):
-        return none
+    return dist, prev
 
-    xy = np.concatenate([[start, goal], P, Q])
+
+def _waypoints(prev, xy, arcs, c, R, arc_step) -> np.ndarray:
+    """The polyline from node 0 (start) to node 1 (goal) along `prev`: segment ends as they are, arcs as
+    circumscribed polygons (see shortest_path)."""
     pieces, node = [], 1
     while node != 0:
         a, e = prev[node]
@@ -332,10 +349,9 @@ def shortest_path(start, goal, obstacles, clearance=0.0, size=WORLD_SIZE, arc_st
             k, a0, delta, na, nb = arcs[-e]
             sign = 1.0 if (na, nb) == (a, node) else -1.0
             start_angle = a0 if sign > 0 else a0 + delta
-            pieces.append(_arc_points(c[k], R[k], start_angle, sign * delta, math.radians(arc_step_deg)))
+            pieces.append(_arc_points(c[k], R[k], start_angle, sign * delta, arc_step))
         node = a
-    waypoints = np.vstack([start[None]] + pieces[::-1])
-    return dist[1], waypoints
+    return np.vstack([xy[0][None]] + pieces[::-1])
 
 
 @kernel

@@ -1,0 +1,175 @@
+"""Training on several worker processes: the seeds split into contiguous groups, one batch per process.
+
+Python's own overhead (dispatching small tensor ops, the loop) is a large part of a lockstep step and holds
+the GIL, so threads cannot use the second core; processes can. Each worker trains its group as one batch,
+writes a run directory of its own under out/shards/<k>/ (its checkpoint included), and sends its result
+back; the parent merges them in seed order. Every seed's training is independent of its batch-mates, so
+the merged result equals one process's, bit for bit.
+"""
+
+from __future__ import annotations
+
+import pickle
+import threading
+import time
+import traceback
+
+import numpy as np
+import pandas as pd
+import torch
+from tqdm import tqdm
+
+from aqrr.learning.config import ConfigError
+from aqrr.learning.learner import TrainingDiverged
+from aqrr.learning.loop import (
+    StoppedEarly,
+    TrainResult,
+    env_dims,
+    make_env,
+    progress_label,
+    refuse_other_run,
+    run_record,
+    summarise,
+    train,
+    write_outputs,
+)
+from aqrr.learning.rundir import RunDir
+
+
+def _shard_main(k: int, queue, threads: int, args: dict) -> None:
+    torch.set_num_threads(threads)
+    # tqdm otherwise makes a multiprocessing lock (a named semaphore) even for a disabled bar; a worker that
+    # is terminated, when another one fails, would leave it behind, and Python warns of it at exit.
+    tqdm.set_lock(threading.RLock())
+    try:
+        result = train(**args, progress=False, _on_episodes=lambda n: queue.put(("episodes", k, n)))
+        # As bytes: a queue would pass tensors as shared-memory handles, which die with this process. The
+        # bytes come from this process's own training, never from a file.
+        queue.put(("done", k, pickle.dumps(result)))
+    except BaseException as exc:  # sent to the parent, which re-raises it
+        queue.put(("error", k, (exc, traceback.format_exc())))
+
+
+def stop_worker_server() -> None:
+    """Stop the processes that `train(..., workers > 1)` leaves running in this process for the next such
+    call: multiprocessing's forkserver and its resource tracker (which the queue's locks registered with).
+
+    A Jupyter kernel (papermill's too) with either still running is killed at shutdown before multiprocessing
+    removes its temp dir, which left a /tmp/pymp-* folder per train stage; the train notebook calls this once
+    it has trained. A script needs nothing: its exit stops them. A later `train(..., workers > 1)` starts them
+    anew. Both stops are private methods, present in CPython since 3.8."""
+    from multiprocessing import forkserver, resource_tracker
+
+    for server in (forkserver._forkserver, resource_tracker._resource_tracker):
+        stop = getattr(server, "_stop", None)
+        if stop is not None:
+            stop()
+
+
+def _context():
+    import multiprocessing as mp
+
+    # forkserver: workers fork from a clean server that imported aqrr once (fast, and safe with torch's
+    # OpenMP pool, which a plain fork of a busy parent is not).
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["aqrr.learning.loop"])
+        return ctx
+    return mp.get_context("spawn")
+
+
+def _start_run_record(rundir: RunDir, run: dict, resume: bool) -> None:
+    """config.json of the merged run, checked against the saved one on --resume before it is rewritten."""
+    if resume and rundir.exists("config.json"):
+        refuse_other_run(rundir.read_config(), run, rundir.path)
+    elif not resume:
+        rundir.clear_checkpoints()
+    rundir.write_config(run)
+
+
+def _collect(queue, procs, workers: int, bar) -> tuple[dict, list]:
+    """Wait for every worker's result, or for the first real failure; terminate the others on a failure."""
+    import queue as queue_module
+
+    results, errors = {}, []
+    try:
+        while len(results) + len(errors) < workers:
+            try:
+                kind, k, payload = queue.get(timeout=1.0)
+            except queue_module.Empty:
+                kind = None
+            if kind == "episodes":
+                bar.update(payload)
+            elif kind == "done":
+                results[k] = pickle.loads(payload)
+            elif kind == "error":
+                errors.append(payload)
+                if not isinstance(payload[0], StoppedEarly):
+                    break  # a real failure: stop the other workers (their checkpoints stay as written)
+            # Checked after every message, not only when none came for a second: the other workers' progress
+            # messages would otherwise keep a dead worker from ever being noticed.
+            dead = [k for k, p in enumerate(procs) if p.exitcode not in (None, 0) and k not in results]
+            if dead and queue.empty():
+                raise RuntimeError(f"training worker(s) {dead} died (exit code {procs[dead[0]].exitcode})")
+    finally:
+        bar.close()
+        # Unless every worker has reported (done, or stopped early as asked), the others are stopped: after a
+        # failure, a dead worker, or an interrupt, waiting for them would mean waiting for their whole run.
+        reported = len(results) + len(errors) == workers
+        for p in procs:
+            if p.is_alive() and not reported:
+                p.terminate()
+            p.join()
+    return results, errors
+
+
+def train_sharded(seeds, rundir: RunDir | None, workers: int, progress: bool, args: dict) -> TrainResult:
+    """train() with the seeds split over `workers` processes; `args` are train's other arguments."""
+    cfg, resume = args["cfg"], args["resume"]
+    probe = make_env(args["env_id"], 1, args["scenario"], cfg)  # bad input fails here, before any worker
+    obs_dim, n_actions = env_dims(probe)
+    groups = [g.tolist() for g in np.array_split(np.array(seeds), workers)]
+    threads = max(1, torch.get_num_threads() // workers)
+    t0 = time.perf_counter()
+    if rundir is not None:
+        _start_run_record(
+            rundir, run_record(cfg, seeds, args["scenario"], args["env_id"], args["device"]), resume
+        )
+    ctx = _context()
+    queue = ctx.Queue()
+    procs = []
+    for k, group in enumerate(groups):
+        shard = {**args, "seeds": group, "out": None if rundir is None else rundir.shard(k).path}
+        procs.append(ctx.Process(target=_shard_main, args=(k, queue, threads, shard), daemon=True))
+        procs[-1].start()
+    bar = tqdm(
+        total=len(seeds) * cfg.episodes,
+        disable=not progress,
+        desc=f"train {progress_label(args['scenario'], args['env_id'])} ({workers} workers)",
+        unit="ep",
+        smoothing=0.05,
+    )
+    results, errors = _collect(queue, procs, workers, bar)
+    if errors:
+        exc, tb = errors[0]
+        if isinstance(exc, (ConfigError, TrainingDiverged, StoppedEarly)):
+            raise exc
+        raise RuntimeError(f"a training worker failed:\n{tb}")
+    parts = [results[k] for k in range(workers)]
+    episodes = pd.concat([r.episodes for r in parts]).sort_values(["seed", "episode"]).reset_index(drop=True)
+    weights = [torch.cat(ws) for ws in zip(*(r.weights for r in parts), strict=True)]
+    traces = [t for r in parts for t in r.traces]
+    elapsed = time.perf_counter() - t0
+    if resume:  # as with one worker, the wall time includes the interrupted part
+        elapsed = max(elapsed, max(r.metrics["wall_time_s"] for r in parts))
+    metrics = summarise(
+        episodes,
+        elapsed,
+        max(r.metrics["lockstep_steps"] for r in parts),
+        sum(r.metrics["gradient_steps"] for r in parts),
+        len(seeds),
+        sum(r.metrics["target_cache_rows"] for r in parts),
+    )
+    if rundir is not None:
+        write_outputs(rundir, episodes, weights, traces, metrics, seeds, cfg, obs_dim, n_actions)
+    return TrainResult(None if rundir is None else rundir.path, episodes, metrics, weights, traces)
