@@ -104,7 +104,7 @@ def test_unknown_scenario_and_missing_seed():
         make_map("maze", 0)
     with pytest.raises(ValueError, match="map_seed"):
         make_map("random", None)
-    assert tuple(SCENARIOS) == ("fixed", "random")
+    assert tuple(SCENARIOS)[:2] == ("fixed", "random")
 
 
 def test_padded_obstacles():
@@ -125,3 +125,20 @@ def test_every_goal_disc_is_free_so_the_shortest_path_to_it_is_the_one_to_the_go
         edge = (np.hypot(x - m.goal[0], y - m.goal[1]) - r).min()
         wall = min(m.goal.min(), g.WORLD_SIZE - m.goal.max())
         assert min(edge, wall) > GOAL_RADIUS + ROBOT_RADIUS
+
+
+def test_blocked_maps_are_random_maps_whose_straight_line_is_blocked():
+    from aqrr.world import maps
+
+    seen = [make_map("blocked", s) for s in range(12)]
+    for m in seen:
+        assert maps.detour(m) >= maps.BLOCKED_MIN_DETOUR
+        assert 5 <= len(m.obstacles) <= 7 and 19.0 <= m.start[1] <= 23.0 and 2.0 <= m.goal[1] <= 6.0
+    again = make_map("blocked", 3)
+    assert again is seen[3] or np.array_equal(again.obstacles, seen[3].obstacles)
+    assert maps._blocked_map.__wrapped__(3).obstacles.tolist() == seen[3].obstacles.tolist()  # seed-pure
+    # A random map that already meets the rule is its own blocked map (the first candidate is accepted).
+    s = next(s for s in range(100) if maps.detour(make_map("random", s)) >= maps.BLOCKED_MIN_DETOUR)
+    assert make_map("blocked", s).obstacles.tolist() == make_map("random", s).obstacles.tolist()
+    with pytest.raises(ValueError, match="map_seed"):
+        make_map("blocked", None)

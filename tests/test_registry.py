@@ -20,7 +20,7 @@ from aqrr.learning.variants import VARIANTS, Variant
 from aqrr.study import recording
 from aqrr.study.evaluate import evaluate
 from aqrr.world import maps
-from aqrr.world.scenarios import SCENARIOS, Scenario
+from aqrr.world.scenarios import SCENARIOS, Scenario, study_scenarios
 
 REPO = Path(__file__).resolve().parent.parent
 SMALL = dict(learning_starts=16, batch_size=8, buffer_size=64, max_episode_steps=40, target_sync=5)
@@ -36,7 +36,7 @@ MAZE = maps.Map(
 
 def test_params_lists_are_the_registries():
     params = yaml.safe_load((REPO / "params.yaml").read_text())
-    assert params["study"]["scenarios"] == list(SCENARIOS)
+    assert params["study"]["scenarios"] == list(study_scenarios())
     assert params["study"]["variants"] == list(variants.study_variants())
 
 
@@ -44,7 +44,10 @@ def test_the_report_stage_depends_on_every_train_stage():
     report = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]["report"]
     deps = set(report["deps"])
     want = {
-        f"runs/{s}/{v}{ext}" for s in SCENARIOS for v in variants.study_variants() for ext in ("", ".ipynb")
+        f"runs/{s}/{v}{ext}"
+        for s in study_scenarios()
+        for v in variants.study_variants()
+        for ext in ("", ".ipynb")
     }
     assert want <= deps, f"dvc.yaml's report stage misses {sorted(want - deps)}"
 
@@ -60,7 +63,9 @@ def test_roles_and_lookups():
         Variant("x", VARIANTS["ddqn"].config, "X", "C0", "favourite")
     assert SCENARIOS["random"].eval_map_seeds(2) == [2**31, 2**31 + 1]
     assert SCENARIOS["fixed"].eval_map_seeds(2) is None
-    assert [SCENARIOS[s].table_name for s in SCENARIOS] == ["table2_fixed", "table3_random"]
+    assert [SCENARIOS[s].table_name for s in SCENARIOS] == ["table2_fixed", "table3_random", "table_blocked"]
+    assert study_scenarios() == ("fixed", "random")  # blocked is the sensitivity study's alone
+    assert SCENARIOS["blocked"].eval_map_seeds(1) == [2**32]
 
 
 def test_a_registered_scenario_and_variant_train_evaluate_and_record(tmp_path, monkeypatch):

@@ -66,7 +66,35 @@ def benchmark_maps(n_maps: int = 2000, first_seed: int = 2**40) -> dict:
     }
 
 
+def detour_summary(scenario: str, map_seeds) -> dict:
+    """The detour (shortest path / straight line) over the maps of `map_seeds`: mean, percentiles, max, and
+    the share at least BLOCKED_MIN_DETOUR (docs/environment.md, "Blocked maps")."""
+    import numpy as np
+
+    from aqrr.world.scenarios import make_map
+
+    d = np.array([maps.detour(make_map(scenario, s)) for s in map_seeds])
+    q10, q50, q90 = np.quantile(d, [0.1, 0.5, 0.9])
+    return {
+        "scenario": scenario,
+        "maps": len(d),
+        "mean": float(d.mean()),
+        "p10": float(q10),
+        "p50": float(q50),
+        "p90": float(q90),
+        "max": float(d.max()),
+        "share_at_least_min_detour": float((d >= maps.BLOCKED_MIN_DETOUR).mean()),
+        "share_unblocked": float((d <= 1.0 + 1e-12).mean()),
+    }
+
+
 if __name__ == "__main__":  # pragma: no cover
+    import sys
+
+    if "--detours" in sys.argv:
+        print(detour_summary("random", range(2000)))
+        print(detour_summary("blocked", range(300)))
+        raise SystemExit
     for sc in SCENARIOS:
         print(benchmark_env(scenario=sc))
     print(benchmark_env(scenario="random", collision_terminates=False))

@@ -1,8 +1,8 @@
 """Run the whole pipeline at smoke size: ``python -m aqrr.commands.smoke`` (``make smoke``).
 
 Copies the repository (without .venv, runs, caches or the DVC cache) to $SMOKE_DIR or a temporary folder,
-merges the ``smoke:`` section of params.yaml over the study protocol there, runs ``dvc repro`` (all 14 train
-stages and the report) and checks that the report, the tables, the figures and the recordings exist.
+merges the ``smoke:`` section of params.yaml over the study protocol there, runs ``dvc repro`` (every train
+stage and the report) and checks that the report, the tables, the figures and the recordings exist.
 Nothing outside the copy is touched. With $SMOKE_DIR set, the copy and its outputs stay there.
 """
 
@@ -38,7 +38,6 @@ IGNORE = shutil.ignore_patterns(
     "*.rrd",
     ".ipynb_checkpoints",
 )
-EXPECTED_STAGES = 15  # 2 scenarios x 7 variants + report
 
 
 def merge(base: dict, over: dict) -> dict:
@@ -75,9 +74,17 @@ def prepare(dest: Path) -> Path:
     return work
 
 
+def expected_stages() -> int:
+    """A train stage per study scenario and variant, and the report."""
+    from aqrr.learning.variants import study_variants
+    from aqrr.world.scenarios import study_scenarios
+
+    return len(study_scenarios()) * len(study_variants()) + 1
+
+
 def check(work: Path) -> list[str]:
     """What is missing from a finished smoke run (empty when all is there)."""
-    missing = []
+    missing, stages = [], expected_stages()
     for rel in (
         "reports/README.md",
         "reports/tables/table2_fixed.md",
@@ -94,15 +101,15 @@ def check(work: Path) -> list[str]:
     ):
         if not (work / rel).is_file():
             missing.append(rel)
-    if len(list((work / "runs").glob("*/*.rrd"))) != EXPECTED_STAGES - 1:
+    if len(list((work / "runs").glob("*/*.rrd"))) != stages - 1:
         missing.append("runs/<scenario>/<variant>.rrd for every train stage")
-    if len(list((work / "metrics").glob("*.json"))) != EXPECTED_STAGES - 1:
+    if len(list((work / "metrics").glob("*.json"))) != stages - 1:
         missing.append("metrics/<scenario>-<variant>.json for every train stage")
-    if len(list((work / "reports" / "notebooks").glob("train-*.html"))) != EXPECTED_STAGES - 1:
+    if len(list((work / "reports" / "notebooks").glob("train-*.html"))) != stages - 1:
         missing.append("reports/notebooks/train-<scenario>-<variant>.html for every train stage")
     lock = yaml.safe_load((work / "dvc.lock").read_text()) if (work / "dvc.lock").exists() else {}
-    if len(lock.get("stages", {})) != EXPECTED_STAGES:
-        missing.append(f"dvc.lock with {EXPECTED_STAGES} stages")
+    if len(lock.get("stages", {})) != stages:
+        missing.append(f"dvc.lock with {stages} stages")
     return missing
 
 

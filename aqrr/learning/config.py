@@ -17,7 +17,8 @@ from aqrr.errors import ConfigError
 
 __all__ = ["Config", "ConfigError", "check_device"]
 
-REDISTRIBUTION_MODES = ("off", "paper")
+REDISTRIBUTION_MODES = ("off", "paper", "consistent", "mixed")
+PRIO_KEYS = ("stored", "reward")
 SELECTION_MODES = ("uniform", "reward_prioritized", "classified")
 
 
@@ -33,11 +34,21 @@ class Config:
     """K of the averaged target Q (§3.2.1): mean over the K most recent target snapshots. 1 is plain DDQN;
     the paper's AQRR uses 5."""
     redistribution: str = "off"
-    """'off', or 'paper': Formula 8 r'_t = r_t + Σ_k γ^k r_{t+k} replaces the stored reward at episode end,
-    used literally in Formula 9 (it double-counts the future: see docs/learner.md)."""
+    """'off'; 'paper': Formula 8 r'_t = r_t + Σ_k γ^k r_{t+k} replaces the stored reward at episode end,
+    used literally in Formula 9, y = r'_t + γ Q̂(s_{t+1}) (it double-counts the future: see
+    docs/learner.md); or 'consistent', the corrected variant: y = r'_t alone, the discounted return to the
+    episode's end, plus γ^{L-t} Q̂(s_L) when the episode was truncated at step L (a Monte-Carlo target); or
+    'mixed': β · (the consistent target) + (1 − β) · (the one-step DDQN target), β = `beta`."""
+    beta: float = 0.5
+    """β in [0, 1], the consistent target's weight under redistribution='mixed' (ignored otherwise): 0 is
+    one-step DDQN's target, 1 the consistent one. Our switch, for the sensitivity study."""
     target_sync: int = 100
     """C: gradient steps between copies of the online net into the target (Table 1: 100). Every copy is also
     a snapshot for the averaged target."""
+    snapshot_every: int | None = None
+    """Gradient steps between the averaged target's snapshots; None: every target sync (C), as the paper
+    does. With K = 1 the one snapshot is the target net, so this is then its sync period. Our switch, for
+    the sensitivity study: K snapshots span K · snapshot_every gradient steps."""
 
     # --- experience selection ----------------------------------------------------------------------
     selection: str = "uniform"
@@ -46,6 +57,10 @@ class Config:
     """Expansion factor c ≥ 1: reward-prioritized selection draws ⌈l·c⌉ candidates (Table 1: 1.5)."""
     top_h: float = 0.5
     """Selection probability h in [0, 1]: the share of the batch taken from the top rewards (Table 1: 0.5)."""
+    prio_key: str = "stored"
+    """What reward-prioritized selection ranks by: 'stored', the stored reward (r' under redistribution,
+    the n-step return with n > 1), as the paper's AQRR stores it; or 'reward', the immediate reward r_t
+    always (our switch, for the sensitivity study)."""
     ecms_share_min: float = 0.1
     """Lower clip of the obstacle pool's share of a batch under 'classified' (our assumption)."""
     ecms_share_max: float = 0.9
@@ -82,6 +97,8 @@ class Config:
     # --- environment and plumbing ------------------------------------------------------------------
     collision_terminates: bool = True
     """Whether a collision ends the episode (the issue's default; the paper implies it)."""
+    progress_scale: float = 10.0
+    """The shaping coefficient of the progress reward, scale · (d_prev − d_now) / diagonal (paper: 10)."""
     checkpoint_every: int = 10
     """Write a resumable checkpoint each time every seed has finished another this many episodes."""
     target_cache: bool = True
@@ -113,6 +130,20 @@ class Config:
             self.redistribution == "off" or self.n_step == 1,
             f"redistribution={self.redistribution!r} takes n_step=1 (r' is already the return to the "
             f"episode's end), got n_step={self.n_step}",
+        )
+        need(0.0 <= self.beta <= 1.0, f"beta must be in [0, 1], got {self.beta}")
+        need(
+            self.prio_key in PRIO_KEYS,
+            f"prio_key must be one of {', '.join(PRIO_KEYS)}, got {self.prio_key!r}",
+        )
+        need(
+            self.snapshot_every is None
+            or (isinstance(self.snapshot_every, int) and self.snapshot_every >= 1),
+            f"snapshot_every must be None or an integer >= 1, got {self.snapshot_every!r}",
+        )
+        need(
+            math.isfinite(self.progress_scale) and self.progress_scale >= 0,
+            f"progress_scale must be a finite number >= 0, got {self.progress_scale}",
         )
         need(
             self.selection in SELECTION_MODES,
@@ -161,6 +192,11 @@ class Config:
         )
         need(self.eps_decay_episodes > 0, f"eps_decay_episodes must be > 0, got {self.eps_decay_episodes}")
         need(self.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+
+    @property
+    def snapshot_period(self) -> int:
+        """Gradient steps between averaged-target snapshots."""
+        return self.target_sync if self.snapshot_every is None else self.snapshot_every
 
     def replace(self, **overrides) -> Config:
         unknown = set(overrides) - {f.name for f in fields(self)}

@@ -112,17 +112,24 @@ class Learner:
         weight = (torch.arange(K, device=self.device)[None, :] < n_valid[:, None]) / n_valid[:, None]
         return (q * weight[:, :, None]).sum(1)
 
+    def _online_rows(self, rows) -> torch.Tensor:
+        return self.flat if rows is None else self.flat[rows]
+
     @torch.no_grad()
     def target(self, batch: dict[str, torch.Tensor], rows=None, next_online_q: torch.Tensor | None = None):
-        """Double-Q: y = R + discount · Q̂(s', argmax_a Q_online(s', a)), discount = γ^m (1 − terminated).
+        """Double-Q: y = R + discount · Q̂(s', argmax_a Q_online(s', a)), discount = γ^m (1 − terminated),
+        plus discount2 · Q̂(s_L, ...) likewise for a batch with the mixed target's second bootstrap.
         A batch sampled with the target cache carries the snapshots' Q-values as "next_q". `next_online_q`
         [E', B, A] is Q_online(s'), when the caller computed it already."""
         if next_online_q is None:
-            online = self.flat if rows is None else self.flat[rows]
-            next_online_q = forward(online, self.sizes, with_ones(batch["next_obs"]))
-        return batch["reward"] + batch["discount"] * self.averaged_target(
+            next_online_q = forward(self._online_rows(rows), self.sizes, with_ones(batch["next_obs"]))
+        y = batch["reward"] + batch["discount"] * self.averaged_target(
             batch["next_obs"], next_online_q.argmax(-1), rows, batch.get("next_q")
         )
+        if "next_obs2" in batch:  # the mixed target's second bootstrap, from s_L (not cached)
+            q2 = forward(self._online_rows(rows), self.sizes, with_ones(batch["next_obs2"]))
+            y = y + batch["discount2"] * self.averaged_target(batch["next_obs2"], q2.argmax(-1), rows)
+        return y
 
     # --- the target cache ----------------------------------------------------------------------------
     # Snapshots are frozen, so each one's Q of a stored s' never changes: replay keeps it (Replay's target
@@ -182,7 +189,7 @@ class Learner:
             raise TrainingDiverged(f"loss is NaN or inf for seed(s) {[self.seeds[e] for e in bad]}")
         self.opt.step([grads], active)  # the chunks' gradients, unstacked
         self.grad_steps += active.long()
-        self._sync(active & (self.grad_steps % self.cfg.target_sync == 0))
+        self._sync(active & (self.grad_steps % self.cfg.snapshot_period == 0))
         self.replay.observe_td(pool_mask, td2, rows)
         loss = torch.zeros(E, device=self.device)
         loss[active] = per_seed

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from aqrr.learning.config import Config, ConfigError, check_device
 from aqrr.learning.episodes import EpisodeBook
 from aqrr.learning.learner import Learner
-from aqrr.learning.replay import EpisodeStager
+from aqrr.learning.replay import EpisodeStager, extra_fields
 from aqrr.learning.rundir import RunDir
 
 PATH_PLANNING = "aqrr/PathPlanning-v0"
@@ -81,10 +81,16 @@ def make_env(env_id: str, n_envs: int, scenario: str, cfg: Config):
             scenario=scenario,
             max_episode_steps=cfg.max_episode_steps,
             collision_terminates=cfg.collision_terminates,
+            progress_scale=cfg.progress_scale,
         )
     return gym.make_vec(
         env_id, num_envs=n_envs, vectorization_mode="sync", max_episode_steps=cfg.max_episode_steps
     )
+
+
+def stager_options(cfg: Config) -> dict:
+    """What the stager releases beyond the target's ingredients (aqrr.learning.replay.extra_fields)."""
+    return {"immediate": "immediate" in extra_fields(cfg), "beta": cfg.beta}
 
 
 def env_dims(env) -> tuple[int, int]:
@@ -207,7 +213,9 @@ def _start(cfg, seeds, scenario, rundir, device, resume, trace_seeds, trace_epis
     E = len(seeds)
     run = run_record(cfg, seeds, scenario, env_id, device)
     learner = Learner(cfg, seeds, obs_dim, env_dims(env)[1], device)
-    stager = EpisodeStager(E, cfg.max_episode_steps, obs_dim, cfg.n_step, cfg.gamma, cfg.redistribution)
+    stager = EpisodeStager(
+        E, cfg.max_episode_steps, obs_dim, cfg.n_step, cfg.gamma, cfg.redistribution, **stager_options(cfg)
+    )
     traced = [seeds.index(s) for s in trace_seeds if s in seeds]
     book = EpisodeBook(E, traced, (int(e) for e in trace_episodes))
     parts = _Parts(env, learner, stager, book, run, rundir, rundir is not None and hasattr(env, "state_dict"))

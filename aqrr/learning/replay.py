@@ -64,12 +64,24 @@ class EpisodeStager:
 
     Without redistribution a transition is released as soon as its n-step window is complete (every step,
     after the first n-1); with it, the whole episode is released when it ends, since r' needs the future.
+    `immediate=True` releases each transition's immediate reward r_t too ("immediate"), for selection
+    that ranks by it (Config.prio_key = 'reward'). Under 'mixed' redistribution (weight `beta`) each
+    transition also carries a second bootstrap, "next_obs2" (s_L) and "discount2" (see `release`).
     """
 
     def __init__(
-        self, n_envs: int, max_steps: int, obs_dim: int, n_step: int, gamma: float, redistribution: str
+        self,
+        n_envs: int,
+        max_steps: int,
+        obs_dim: int,
+        n_step: int,
+        gamma: float,
+        redistribution: str,
+        immediate: bool = False,
+        beta: float = 0.0,
     ):
         self.n_step, self.gamma, self.redistribution = n_step, gamma, redistribution
+        self.immediate, self.beta = immediate, beta
         E, T = n_envs, max_steps
         self.obs = np.zeros((E, T, obs_dim), np.float32)
         self.next_obs = np.zeros((E, T, obs_dim), np.float32)
@@ -93,10 +105,8 @@ class EpisodeStager:
 
     def release(self, ended: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Transitions ready to store, seed-major: (e_idx, fields). Ended episodes are flushed and cleared."""
-        if self.redistribution == "paper":
-            for e in np.flatnonzero(ended):
-                L = self.length[e]
-                self.reward[e, :L] = reward_to_go(self.reward[e, :L], self.gamma)
+        whole_episodes = self.redistribution != "off"
+        if whole_episodes:
             upto = np.where(ended, self.length, self.released)
         else:
             upto = np.where(ended, self.length, np.maximum(self.released, self.length - self.n_step + 1))
@@ -104,9 +114,21 @@ class EpisodeStager:
         e_idx = np.repeat(np.arange(len(counts)), counts)
         starts = np.cumsum(counts) - counts
         t_idx = self.released[e_idx] + np.arange(len(e_idx)) - starts[e_idx]
-        R, m, no_boot = stored_returns(
-            self.reward, self.length, self.terminated & ended, e_idx, t_idx, self.n_step, self.gamma
-        )
+        r_t = self.reward[e_idx, t_idx].copy() if self.immediate or self.redistribution == "mixed" else None
+        if whole_episodes:
+            for e in np.flatnonzero(ended):
+                L = self.length[e]
+                self.reward[e, :L] = reward_to_go(self.reward[e, :L], self.gamma)
+        if self.redistribution == "consistent":
+            # y = r'_t, bootstrapping only from the last observation of a truncated episode, γ^(L-t) away.
+            R, m = self.reward[e_idx, t_idx], self.length[e_idx] - t_idx
+            no_boot = (self.terminated & ended)[e_idx]
+        elif self.redistribution == "mixed":
+            return e_idx, self._mixed(ended, upto, e_idx, t_idx, r_t)
+        else:
+            R, m, no_boot = stored_returns(
+                self.reward, self.length, self.terminated & ended, e_idx, t_idx, self.n_step, self.gamma
+            )
         last = t_idx + m - 1
         out = {
             "obs": self.obs[e_idx, t_idx],
@@ -116,10 +138,38 @@ class EpisodeStager:
             "discount": np.where(no_boot, 0.0, self.gamma**m).astype(np.float32),
             "obstacle": self.obstacle[e_idx, t_idx],
         }
+        if self.immediate:
+            out["immediate"] = r_t.astype(np.float32)
+        self._clear(ended, upto)
+        return e_idx, out
+
+    def _mixed(self, ended, upto, e_idx, t_idx, r_t) -> dict[str, np.ndarray]:
+        """y = β (r'_t + γ^(L-t) [truncated] Q̂(s_L)) + (1 - β)(r_t + γ [t < L-1 or truncated] Q̂(s_{t+1})):
+        stored as R = β r'_t + (1 - β) r_t with two bootstraps, s_{t+1} ("next_obs", "discount") and s_L
+        ("next_obs2", "discount2"). β = 0 is the one-step DDQN target, β = 1 the consistent one."""
+        beta, gamma = self.beta, self.gamma
+        L = self.length[e_idx]
+        truncated = ~(self.terminated & ended)[e_idx]
+        terminal_step = (t_idx == L - 1) & ~truncated
+        out = {
+            "obs": self.obs[e_idx, t_idx],
+            "action": self.action[e_idx, t_idx],
+            "reward": (beta * self.reward[e_idx, t_idx] + (1.0 - beta) * r_t).astype(np.float32),
+            "next_obs": self.next_obs[e_idx, t_idx],
+            "discount": np.where(terminal_step, 0.0, (1.0 - beta) * gamma).astype(np.float32),
+            "next_obs2": self.next_obs[e_idx, L - 1],
+            "discount2": np.where(truncated, beta * gamma ** (L - t_idx), 0.0).astype(np.float32),
+            "obstacle": self.obstacle[e_idx, t_idx],
+        }
+        if self.immediate:
+            out["immediate"] = r_t.astype(np.float32)
+        self._clear(ended, upto)
+        return out
+
+    def _clear(self, ended, upto) -> None:
         self.released = np.where(ended, 0, upto)
         self.length[ended] = 0
         self.terminated[ended] = False
-        return e_idx, out
 
     def state_dict(self) -> dict:
         return {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
@@ -157,11 +207,18 @@ class Ring:
     200-byte row (`aqrr`) has fewer of them than its fields stored apart. A batch's gather from a full buffer
     took about half the time (0.50 against 0.99 ms at E = 50; docs/learner.md)."""
 
-    def __init__(self, n_envs: int, capacity: int, obs_dim: int, device="cpu", next_q_shape=None):
+    def __init__(self, n_envs: int, capacity: int, obs_dim: int, device="cpu", next_q_shape=None, extras=()):
         E, C, D1 = n_envs, capacity, obs_dim + 1
         self.capacity = C
         self.q_cols = math.prod(next_q_shape) if next_q_shape is not None else 0
-        self.width = _STATES + 2 * D1 + self.q_cols
+        # Optional fields after s and s' (EXTRA_FIELDS), only for the configs that use them: the record of
+        # every other config keeps its layout.
+        widths = {"immediate": 1, "discount2": 1, "next_obs2": obs_dim}
+        self.extra_cols, at = {}, _STATES + 2 * D1
+        for name in extras:
+            self.extra_cols[name] = (at, at + widths[name])
+            at += widths[name]
+        self.width = at + self.q_cols
         self.record = _zeros((E, C, self.width), device)
         self.states = self.record[..., _STATES : _STATES + 2 * D1].view(E, C, 2, D1)  # [E, C, (s, s'), D1]
         self.states[..., obs_dim] = 1.0
@@ -174,6 +231,8 @@ class Ring:
         }
         if next_q_shape is not None:
             self.data["next_q"] = self.record[..., self.width - self.q_cols :].view(E, C, *next_q_shape)
+        for name, (a, b) in self.extra_cols.items():
+            self.data[name] = self.record[..., a] if b == a + 1 else self.record[..., a:b]
         self.ptr = np.zeros(E, np.int64)
         self.size = np.zeros(E, np.int64)
 
@@ -196,6 +255,8 @@ class Ring:
         rows[:, _STATES : _STATES + D] = batch["obs"][keep]
         rows[:, _STATES + D + 1 : _STATES + 2 * D + 1] = batch["next_obs"][keep]
         rows[:, [_STATES + D, _STATES + 2 * D + 1]] = 1.0
+        for name, (a, b) in self.extra_cols.items():
+            rows[:, a:b] = batch[name][keep].reshape(len(e), b - a)
         device = self.record.device
         ti = (torch.from_numpy(e).to(device), torch.from_numpy(slot).to(device))
         self.record[..., : rows.shape[1]][ti] = torch.from_numpy(rows).to(device)
@@ -244,6 +305,10 @@ class Ring:
         }
         if self.q_cols:
             out["next_q"] = got[..., self.width - self.q_cols :].view(E, B, *self.data["next_q"].shape[2:])
+        for name in ("discount2", "next_obs2"):  # the mixed target's second bootstrap
+            if name in self.extra_cols:
+                a, b = self.extra_cols[name]
+                out[name] = got[..., a] if b == a + 1 else got[..., a:b]
         return _state_views(out)
 
     def state_dict(self) -> dict:
@@ -336,6 +401,17 @@ def prioritized_torch(rewards: torch.Tensor, batch: int, n_top: int, keys: torch
     return torch.cat([top, fill], dim=1)
 
 
+def extra_fields(cfg) -> tuple[str, ...]:
+    """The optional transition fields a config needs: the immediate reward when selection ranks by it, the
+    second bootstrap (s_L and its discount) of the mixed redistribution target."""
+    out = ()
+    if cfg.selection == "reward_prioritized" and cfg.prio_key == "reward":
+        out += ("immediate",)
+    if cfg.redistribution == "mixed":
+        out += ("discount2", "next_obs2")
+    return out
+
+
 class Replay:
     """The learner's view of replay: store released transitions, and sample a batch by the config's rule."""
 
@@ -343,14 +419,15 @@ class Replay:
         """`next_q_shape` (K, A): the pools keep the learner's target cache (see Ring)."""
         self.cfg = cfg
         self.classified = cfg.selection == "classified"
+        extras = extra_fields(cfg)
         if self.classified:
             # ECMS-DDQN: obstacle-related transitions and the rest in two pools, half the capacity each, so
             # that every variant stores the same amount of experience (our choice).
             half = max(cfg.buffer_size // 2, cfg.batch_size)
-            self.pools = [Ring(n_envs, half, obs_dim, device, next_q_shape) for _ in range(2)]
+            self.pools = [Ring(n_envs, half, obs_dim, device, next_q_shape, extras) for _ in range(2)]
             self.pool_loss = torch.ones(2, n_envs, dtype=torch.float64, device=device)
         else:
-            self.pools = [Ring(n_envs, cfg.buffer_size, obs_dim, device, next_q_shape)]
+            self.pools = [Ring(n_envs, cfg.buffer_size, obs_dim, device, next_q_shape, extras)]
 
     @property
     def size(self) -> np.ndarray:
@@ -412,7 +489,8 @@ class Replay:
             ring = self.pools[0]
             m = math.ceil(B * cfg.expand_c)
             cand = ring.uniform(draw(m), rows)
-            stored = ring.data["reward"] if rows is None else ring.data["reward"][rows]
+            key = ring.data["immediate" if "immediate" in ring.data else "reward"]  # Config.prio_key
+            stored = key if rows is None else key[rows]
             keys = draw(prioritized_keys(m, B, cfg.top_h))
             pick = reward_prioritized(stored.gather(1, cand), B, cfg.top_h, keys)
             return ring.gather(cand.gather(1, pick), rows)

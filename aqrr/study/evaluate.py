@@ -39,7 +39,7 @@ def evaluate(
     weights: dict | None = None,
 ) -> EvalResult:
     """Run every seed's greedy policy once on each map: the fixed map, or the random maps of map_seeds."""
-    from aqrr.world.env import PathPlanningVectorEnv
+    from aqrr.world.env import REWARD_PROGRESS_SCALE, PathPlanningVectorEnv
     from aqrr.world.geometry import shortest_path
     from aqrr.world.scenarios import scenario as get_scenario
 
@@ -58,6 +58,7 @@ def evaluate(
         scenario=scenario,
         max_episode_steps=max_steps,
         collision_terminates=cfg["collision_terminates"],
+        progress_scale=cfg.get("progress_scale", REWARD_PROGRESS_SCALE),  # runs from before the field
     )
     options = {"map_seeds": np.tile(map_list, E)} if sc.draws_map_seeds else None
     obs, _ = env.reset(seed=0, options=options)  # the map seed fixes the map; the env seed is then unused

@@ -90,12 +90,20 @@ class _Core:
     the table's columns (``_move_kernel``, ``_sense_kernel``, ``_reward_kernel``, ``_write_map``).
     """
 
-    def __init__(self, num_envs: int, scenario: str, max_episode_steps: int, collision_terminates: bool):
+    def __init__(
+        self,
+        num_envs: int,
+        scenario: str,
+        max_episode_steps: int,
+        collision_terminates: bool,
+        progress_scale: float = REWARD_PROGRESS_SCALE,
+    ):
         n = num_envs
         self.n = n
         self.scenario = scenario
         self.max_episode_steps = int(max_episode_steps)
         self.collision_terminates = bool(collision_terminates)
+        self.progress_scale = float(progress_scale)
         self.rngs: list[np.random.Generator | None] = [None] * n
         self.table = np.zeros((_ROWS, n))
         self.table[:_M], self.table[_M : 2 * _M] = PAD_ROW[0], PAD_ROW[1]
@@ -177,7 +185,7 @@ class _Core:
         rewards, flags = np.empty((5, self.n)), np.empty((5, self.n), dtype=bool)
         _reward_kernel(
             self.table, actions, auto, collision, d_prev, clearance, _TURN_REWARDS,
-            self.collision_terminates, self.max_episode_steps, rewards, flags,
+            self.collision_terminates, self.max_episode_steps, self.progress_scale, rewards, flags,
         )  # fmt: skip
         r_progress, r_turn, r_near, r_terminal, reward = rewards
         success, collision, near, terminated, truncated = flags
@@ -274,20 +282,23 @@ def _sense_kernel(t, ray_cos_sin, features, clearance):
 
 
 @kernel
-def _reward_kernel(t, actions, auto, collision, d_prev, clearance, turn_rewards, terminates, max_steps, r, f):
+def _reward_kernel(
+    t, actions, auto, collision, d_prev, clearance, turn_rewards, terminates, max_steps, scale, r, f
+):
     """The step's reward and flags, from the move's collision flags and the goal distance before it.
 
-    Rows of r [5, N]: progress 10 (d_prev - d_now) / diagonal, turn (REWARD_TURN unless straight), near
-    (REWARD_NEAR when the clearance is under NEAR_DISTANCE), terminal (REWARD_GOAL on success,
-    REWARD_COLLISION on a collision), and their sum. Rows of f [5, N]: success, collision, near, terminated,
-    truncated. A sub-env that only autoreset this step (auto) gets zeros and False everywhere.
+    Rows of r [5, N]: progress scale (d_prev - d_now) / diagonal (scale: the env's progress_scale), turn
+    (REWARD_TURN unless straight), near (REWARD_NEAR when the clearance is under NEAR_DISTANCE), terminal
+    (REWARD_GOAL on success, REWARD_COLLISION on a collision), and their sum. Rows of f [5, N]: success,
+    collision, near, terminated, truncated. A sub-env that only autoreset this step (auto) gets zeros and
+    False everywhere.
     """
     for i in range(t.shape[1]):
         live = not auto[i]
         success = t[_DIST, i] <= GOAL_RADIUS and not collision[i] and live
         hit = collision[i] and live
         near = clearance[i] < NEAR_DISTANCE and live
-        progress = (d_prev[i] - t[_DIST, i]) * (REWARD_PROGRESS_SCALE / DIAGONAL) * (1.0 if live else 0.0)
+        progress = (d_prev[i] - t[_DIST, i]) * (scale / DIAGONAL) * (1.0 if live else 0.0)
         turn = turn_rewards[actions[i]] if live else 0.0
         near_r = REWARD_NEAR if near else 0.0
         terminal = REWARD_GOAL * (1.0 if success else 0.0) + REWARD_COLLISION * (1.0 if hit else 0.0)

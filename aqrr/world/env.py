@@ -11,9 +11,9 @@ Semantics (see docs/environment.md for the full table):
   ``REWARD_COLLISION`` and, with ``collision_terminates=True`` (default), ends the episode. Without
   termination the robot can turn away on the next step.
 - Goal: the centre ends the move within ``GOAL_RADIUS`` of the goal: ``REWARD_GOAL``, terminated.
-- Reward = 10 (d_prev - d_now) / diagonal - 0.01 [turned] - 0.1 [clearance < NEAR_DISTANCE] + terminal,
-  with clearance the edge-to-edge gap between the robot disc and the nearest obstacle (walls excluded),
-  taken after the move.
+- Reward = s (d_prev - d_now) / diagonal - 0.01 [turned] - 0.1 [clearance < NEAR_DISTANCE] + terminal, with s
+  = ``progress_scale`` (the paper's 10, ``REWARD_PROGRESS_SCALE``) and clearance the edge-to-edge gap between
+  the robot disc and the nearest obstacle (walls excluded), taken after the move.
 - Truncation: ``truncated`` is True on the step that makes the episode ``max_episode_steps`` long, even if
   that step also terminates (the same rule as gymnasium's TimeLimit, so ``gymnasium.make``'s wrapper and
   the env's own limit agree).
@@ -77,6 +77,7 @@ class PathPlanningEnv(gymnasium.Env):
         scenario: str = "fixed",
         max_episode_steps: int = 1000,
         collision_terminates: bool = True,
+        progress_scale: float = REWARD_PROGRESS_SCALE,
         render_mode: str | None = None,
     ):
         _check_kwargs(scenario, max_episode_steps, render_mode, self.metadata["render_modes"])
@@ -85,7 +86,7 @@ class PathPlanningEnv(gymnasium.Env):
         self.robot_radius = ROBOT_RADIUS
         self.observation_space = _observation_space()
         self.action_space = spaces.Discrete(len(ACTION_TURNS_DEG))
-        self._core = _Core(1, scenario, max_episode_steps, collision_terminates)
+        self._core = _Core(1, scenario, max_episode_steps, collision_terminates, progress_scale)
         self._trail: list[np.ndarray] = []
 
     def reset(self, *, seed=None, options=None):
@@ -157,6 +158,7 @@ class PathPlanningVectorEnv(VectorEnv):
         scenario: str = "fixed",
         max_episode_steps: int = 1000,
         collision_terminates: bool = True,
+        progress_scale: float = REWARD_PROGRESS_SCALE,
         render_mode: str | None = None,
     ):
         _check_kwargs(scenario, max_episode_steps, render_mode, self.metadata["render_modes"])
@@ -168,7 +170,7 @@ class PathPlanningVectorEnv(VectorEnv):
         self.single_action_space = spaces.Discrete(len(ACTION_TURNS_DEG))
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._core = _Core(self.num_envs, scenario, max_episode_steps, collision_terminates)
+        self._core = _Core(self.num_envs, scenario, max_episode_steps, collision_terminates, progress_scale)
 
     def reset(self, *, seed=None, options=None):
         n, core = self.num_envs, self._core

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aqrr.world.geometry import WORLD_SIZE, kernel, path_exists
+from aqrr.world.geometry import WORLD_SIZE, kernel, path_exists, shortest_path
 
 ROBOT_RADIUS = 0.3
 MAX_OBSTACLES = 7
@@ -40,6 +40,9 @@ CENTRE_Y_RANGE = (6.0, 19.0)  # obstacle centres lie between the start and goal 
 START_REGION = ((2.0, 23.0), (19.0, 23.0))  # (x range, y range): the upper region (y: issue #2, x: ours)
 GOAL_REGION = ((2.0, 23.0), (2.0, 6.0))  # the lower region
 POINT_CLEARANCE = 1.5  # m from start/goal to any obstacle edge (issue #2)
+# The blocked scenario's maps: the straight line must be blocked enough that the shortest path is at least
+# this much longer (the fixed map's is 1.049); issue #34 (sensitivity study).
+BLOCKED_MIN_DETOUR = 1.03
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,9 +156,28 @@ def _random_map(map_seed: int) -> Map:
     return _draw_random_map(map_seed, first_draws=2 + 3 * CIRCLE_BATCH + 4 * POINT_BATCH)
 
 
-def _draw_random_map(map_seed: int, first_draws: int) -> Map:
+@functools.lru_cache(maxsize=8192)
+def _blocked_map(map_seed: int) -> Map:
+    return _draw_random_map(map_seed, 2 + 3 * CIRCLE_BATCH + 4 * POINT_BATCH, min_detour=BLOCKED_MIN_DETOUR)
+
+
+def blocked_map(map_seed: int | None) -> Map:
+    """The blocked map of ``map_seed``: the random-map rules, and the robot's shortest path at least
+    BLOCKED_MIN_DETOUR times the straight line (candidates of the seed's stream are drawn until one is)."""
+    if map_seed is None or int(map_seed) < 0:
+        raise ValueError("a blocked map needs an integer map_seed >= 0")
+    return _blocked_map(int(map_seed))
+
+
+def detour(m: Map) -> float:
+    """The robot's exact shortest path on `m` over the straight line from start to goal (1: unblocked)."""
+    return shortest_path(m.start, m.goal, m.obstacles, ROBOT_RADIUS)[0] / float(np.hypot(*(m.goal - m.start)))
+
+
+def _draw_random_map(map_seed: int, first_draws: int, min_detour: float | None = None) -> Map:
     """The random map of ``map_seed``, drawing ``first_draws`` uniforms first and more as needed: the map is
-    the same for any ``first_draws`` (a generator's doubles form one stream however the calls split it)."""
+    the same for any ``first_draws`` (a generator's doubles form one stream however the calls split it).
+    With ``min_detour``, a candidate is also rejected unless its detour is at least that."""
     rng = np.random.Generator(np.random.PCG64(map_seed))  # = np.random.default_rng(map_seed)
     u = rng.random(first_draws)
     out, pos = np.empty(_OUT), 0
@@ -174,7 +196,9 @@ def _draw_random_map(map_seed: int, first_draws: int) -> Map:
         circles, start, goal = values[:k].reshape(n, 3), values[k : k + 2], values[k + 2 :]
         # Accept only maps where the robot can reach the goal (the oracle's existence answer).
         if path_exists(start, goal, circles, clearance=ROBOT_RADIUS):
-            return Map(circles, start, goal, float(out[_OUT - 1]))
+            m = Map(circles, start, goal, float(out[_OUT - 1]))
+            if min_detour is None or detour(m) >= min_detour:
+                return m
 
 
 def padded_obstacles(obstacles: np.ndarray, rows: int = MAX_OBSTACLES) -> np.ndarray:

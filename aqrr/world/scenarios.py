@@ -15,6 +15,8 @@ from aqrr.world import maps
 
 HELD_OUT_BASE = 2**31
 """Training maps are drawn from [0, 2**31); held-out evaluation maps are named by seeds from here on."""
+BLOCKED_HELD_OUT_BASE = 2**32
+"""The blocked scenario's own held-out map seeds (disjoint from the random scenario's)."""
 
 
 @dataclass(frozen=True)
@@ -30,6 +32,8 @@ class Scenario:
     """First seed of the held-out evaluation maps (seed base + i for map i); None: evaluated on its map."""
     paper_table: int | None = None
     """The paper table this scenario reproduces (2 or 3), or None."""
+    in_study: bool = True
+    """Part of the main study (dvc.yaml's train stages, the report); False: the sensitivity study's only."""
 
     def map(self, map_seed: int | None = None) -> maps.Map:
         if self.draws_map_seeds and (map_seed is None or map_seed < 0):
@@ -67,8 +71,21 @@ SCENARIOS: dict[str, Scenario] = {
             held_out_base=HELD_OUT_BASE,
             paper_table=3,
         ),
+        Scenario(
+            "blocked",
+            f"random maps whose shortest path is at least {maps.BLOCKED_MIN_DETOUR} x the straight line",
+            maps.blocked_map,
+            draws_map_seeds=True,
+            held_out_base=BLOCKED_HELD_OUT_BASE,
+            in_study=False,
+        ),
     )
 }
+
+
+def study_scenarios() -> tuple[str, ...]:
+    """The main study's scenarios (params.yaml's study.scenarios, the report)."""
+    return tuple(n for n, s in SCENARIOS.items() if s.in_study)
 
 
 def scenario(name: str) -> Scenario:
