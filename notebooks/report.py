@@ -29,7 +29,7 @@ from IPython.display import Markdown, display
 
 from aqrr.learning import variants
 from aqrr.study import report
-from aqrr.world.scenarios import SCENARIOS
+from aqrr.world.scenarios import SCENARIOS, study_scenarios
 
 # %% tags=["parameters"]
 runs = "runs"  # the study folder: <runs>/<scenario>/<variant>/ and <runs>/<scenario>/<variant>.ipynb
@@ -51,13 +51,16 @@ readme = report.write_report(runs, out, opt, started=started)
 print(f"wrote {readme} in {time.time() - started:.1f} s")
 
 # %% [markdown]
-# ## Tables 2 and 3 beside the paper, and the claims checked
+# ## Tables 2 and 3 beside the paper, greedy evaluation by detour, and the claims checked
 
 # %%
 tables = Path(out, "tables")
-names = [sc.table_name for sc in SCENARIOS.values()] + [f"improvement_over_{variants.BASELINE}", "claims"]
+names = [SCENARIOS[s].table_name for s in study_scenarios()] + [f"improvement_over_{variants.BASELINE}"]
+# The detour tables exist only where a scenario's greedy evaluation runs on many maps.
+names += ["greedy_by_detour_paired", "claims"]
 for name in names:
-    display(Markdown(f"### {name}\n\n" + (tables / f"{name}.md").read_text()))
+    if (tables / f"{name}.md").exists():
+        display(Markdown(f"### {name}\n\n" + (tables / f"{name}.md").read_text()))
 
 # %% [markdown]
 # ## Figures

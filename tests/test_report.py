@@ -9,9 +9,9 @@ import pytest
 
 from aqrr.learning import variants
 from aqrr.learning.rundir import RunDir
-from aqrr.study import claims, report, tables
+from aqrr.study import claims, report, summary, tables
 from aqrr.study.stats import per_training
-from aqrr.world.scenarios import SCENARIOS
+from aqrr.world.scenarios import SCENARIOS, study_scenarios
 
 
 def _episodes(seeds: int, episodes: int, ret, steps) -> pd.DataFrame:
@@ -71,7 +71,7 @@ def test_eval_round_trip(tmp_path):
 def _study(aqrr_gain: float) -> dict:
     rng = np.random.default_rng(0)
     study = {}
-    for s in SCENARIOS:
+    for s in study_scenarios():
         for v in variants.study_variants():
             gain = aqrr_gain if v == "aqrr" else 0.0
             noise = rng.normal(0, 0.01, (30, 12))
@@ -83,25 +83,31 @@ def _study(aqrr_gain: float) -> dict:
 
 def test_claims_follow_the_numbers():
     opt = report.Options(n_resamples=500)
-    better = claims.claims(_study(aqrr_gain=1.0), opt).set_index("claim")["verdict"]
-    assert better["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "supported"
-    assert better["random: AQRR-DDQN has the shortest average time (Table 3)"] == "supported"
-    assert better["fixed: AQRR-DDQN improves reward per step over DDQN"] == "supported"
-    # 1/5 higher reward per step is a 20% improvement: the paper's 11.43% is outside our CI.
-    assert better["fixed: AQRR-DDQN improves it by about 11.43% (the paper's figure)"] == "not supported"
-    evidence = claims.claims(_study(aqrr_gain=1.0), opt).set_index("claim")["evidence"]
+    # 2000 resamples: the smallest p is 2 / 2001, small enough to survive Holm over the 28 claims with one.
+    better = claims.claims(_study(aqrr_gain=1.0), report.Options(n_resamples=2000)).set_index("claim")
+    verdict = better["verdict"]
+    assert verdict["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "supported"
+    # One batched wall-clock figure per variant cannot test per-training times, whichever is shorter.
+    assert verdict["random: AQRR-DDQN has the shortest average time (Table 3)"] == "not testable here"
+    assert verdict["fixed: AQRR-DDQN improves reward per step over DDQN"] == "supported"
+    # 1/5 higher reward per step is a 20% improvement: the paper's 11.43% lies below our CI.
+    size = "fixed: AQRR-DDQN improves it by about 11.43% (the paper's figure)"
+    assert verdict[size] == "supported, larger effect"
     # The paper's own Table 2 gives 0.105 / 0.093 - 1 = 12.90%, not its text's 11.43%.
-    assert evidence["fixed: AQRR-DDQN improves it by about 11.43% (the paper's figure)"].endswith(
-        "(ours larger); its Tables 2/3 give 12.90%, outside it"
-    )
+    assert better.loc[size, "evidence"].endswith("(ours larger); its Tables 2/3 give 12.90%, outside it")
+    assert better.loc[size, "unpaired"].startswith("unpaired 20.")
+    assert better.loc[size, "survives_holm"] == "yes"  # every resample on one side: 28 x 2 / 2001 < 0.05
+    # Every episode succeeds in 50 steps for every variant: no difference in steps or in the time analogue.
+    assert verdict["fixed: AQRR-DDQN has the fewest average steps (Table 2)"] == "no difference"
+    assert better.loc["fixed: AQRR-DDQN has the fewest average steps (Table 2)", "survives_holm"] == "n/a"
     # Clearly worse: the other way, significantly.
     worse = claims.claims(_study(aqrr_gain=-1.0), opt).set_index("claim")["verdict"]
     assert worse["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "contradicted"
     assert worse["random: AQRR-DDQN improves reward per step over DDQN"] == "contradicted"
-    # A hair worse, within the noise: the other way, but not significantly.
+    # A hair worse, within the noise: the paired CI contains no effect.
     tie = claims.claims(_study(aqrr_gain=-0.0005), opt).set_index("claim")["verdict"]
-    assert tie["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "not supported"
-    assert tie["fixed: AQRR-DDQN improves reward per step over DDQN"] == "not supported"
+    assert tie["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "no difference"
+    assert tie["fixed: AQRR-DDQN improves reward per step over DDQN"] == "no difference"
 
 
 def test_ablation_and_improvement_tables():
@@ -122,19 +128,31 @@ def test_ablation_and_improvement_tables():
 def test_summary_says_where_ours_and_the_papers_part():
     opt = report.Options(n_resamples=300)
     study = _study(aqrr_gain=1.0)
-    results = {s: tables.paper_comparison(study, s, opt) for s in SCENARIOS}
-    lines = claims.summary(results, tables.ablation(study, opt))
+    results = {s: tables.paper_comparison(study, s, opt) for s in study_scenarios()}
+    lines = summary.summary(results, tables.ablation(study, opt))
     # Every return of ours is 5 (+1 for AQRR) per 10-episode mean against the paper's 8.85 to 9.52: all 8
-    # paper values lie above our CIs. Steps: ours 50 against the paper's 60.63 to 94.66, all above too.
+    # paper values lie above our CIs. Steps: ours 50 against the paper's 60.63 to 94.66, all above too, the
+    # literal figure and the one over successful episodes alike (every episode succeeds here).
     assert lines[0].startswith("- Average return: the paper's value lies outside our 95% CI in 8 of 8")
     assert "(ours higher in 0, lower in 8)" in lines[0]
+    assert lines[1].startswith("- Average steps (all last episodes, Formula 14):")
     assert "(ours higher in 0, lower in 8)" in lines[1]
+    assert lines[2].startswith("- Average steps (last episodes that reached the goal), against the paper's")
+    assert lines[2].endswith("; 0 of 240 trainings have no successful last episode.")
     # Reward per step: ours 0.1 (0.12 for AQRR) against the paper's 0.093 to 0.156; 0.1 is above the fixed
     # map's 0.093 to 0.099 and below the random maps' 0.143 to 0.151; AQRR's 0.12 is above 0.105 and below
     # 0.156.
-    assert "(ours higher in 4, lower in 4)" in lines[2]
-    # Ablation: the single switches equal DDQN here; AQRR is the best.
-    assert lines[3].startswith("- fixed, ablation: the best single switch by mean reward per step is")
+    assert "(ours higher in 4, lower in 4)" in lines[3]
+    assert lines[4].startswith(
+        "- Success rate over the same last episodes (the paper gives none): 100% to 100%"
+    )
+    assert lines[5].startswith("- Average time: not testable here (")
+    # Ablation: the single switches equal DDQN up to noise; AQRR is the best, higher by its paired CI.
+    assert lines[6].startswith("- fixed, ablation: the best single switch by mean reward per step is")
+    assert (
+        "AQRR-DDQN +0.020 [+0.020, +0.020] (30 pairs), P(better) 1.000 [1.000, 1.000], above 1/2" in lines[6]
+    )
+    assert "below 1/2" not in lines[6]
 
 
 def test_greedy_evaluation_gives_the_ratio_to_the_goal_centre_and_to_the_goal_disc():
@@ -231,8 +249,9 @@ def test_a_scenario_and_a_variant_registered_later_appear_in_the_report(tmp_path
     ev = pd.read_csv(out / "tables" / "greedy_evaluation.csv")
     assert list(zip(ev.scenario, ev.variant, strict=True)) == list(study)
     verdicts = pd.read_csv(out / "tables" / "claims.csv").set_index("claim")["verdict"]
-    assert verdicts["maze: AQRR-DDQN has the shortest average time"] == "supported"
-    assert verdicts["fixed: AQRR-DDQN has the shortest average time (Table 2)"] == "supported"
+    assert verdicts["maze: AQRR-DDQN has the shortest average time"] == "not testable here"
+    # Two seeds, AQRR-DDQN's reward per step 0.02 above DDQN's on both: every paired resample is above 0.
+    assert verdicts["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "supported"
     assert not any("maze" in c and "paper's figure" in c for c in verdicts.index)
     # Its figures, and README.md showing all of it.
     for name in ("learning_curves", "learning_curves_ablation", "paths"):

@@ -118,3 +118,68 @@ def test_mean_band():
 def test_bad_confidence():
     with pytest.raises(ValueError, match="confidence"):
         stats.mean_ci([1, 2, 3], confidence=95)
+
+
+def _seeded_pairs(n=40):
+    """Two variants' per-training values that share a large per-seed effect, indexed by seed."""
+    import pandas as pd
+
+    rng = np.random.default_rng(8)
+    shared = rng.normal(0, 1.0, n)
+    x = pd.Series(3.3 + shared + rng.normal(0, 0.1, n), index=pd.RangeIndex(n, name="seed"))
+    y = pd.Series(3.0 + shared + rng.normal(0, 0.1, n), index=pd.RangeIndex(n, name="seed"))
+    return x, y
+
+
+def test_paired_difference_is_scipys_bootstrap_of_the_differences():
+    import scipy.stats
+
+    from aqrr.study import paired
+
+    x, y = _seeded_pairs()
+    got = paired.difference(x, y, n_resamples=1999, seed=3)
+    d = (x - y).to_numpy()
+    want = scipy.stats.bootstrap(
+        (d,), np.mean, n_resamples=1999, method="percentile", rng=np.random.default_rng(3)
+    )
+    assert got.est.value == pytest.approx(d.mean())
+    assert (got.est.low, got.est.high) == (want.confidence_interval.low, want.confidence_interval.high)
+    assert got.est.n == 40
+    np.testing.assert_array_equal(np.sort(got.dist), np.sort(want.bootstrap_distribution))
+    # The shared per-seed effect cancels in the pairs: the paired interval is far narrower than the
+    # unpaired one of the same difference of means.
+    unpaired = stats.bootstrap_ci([x, y], lambda a, b, axis=-1: a.mean(axis) - b.mean(axis), seed=3)
+    assert got.est.high - got.est.low < (unpaired.high - unpaired.low) / 5
+
+
+def test_paired_ratio_is_scipys_paired_bootstrap():
+    import scipy.stats
+
+    from aqrr.study import paired
+
+    x, y = _seeded_pairs()
+    got = paired.ratio_pct(x, y, n_resamples=999, seed=5)
+    want = scipy.stats.bootstrap(
+        (x.to_numpy(), y.to_numpy()),
+        lambda a, b, axis: 100 * (a.mean(axis) / b.mean(axis) - 1),
+        paired=True,
+        vectorized=True,
+        n_resamples=999,
+        method="percentile",
+        rng=np.random.default_rng(5),
+    )
+    assert got.est.value == pytest.approx(100 * (x.mean() / y.mean() - 1))
+    assert (got.est.low, got.est.high) == (want.confidence_interval.low, want.confidence_interval.high)
+
+
+def test_paired_p_value_agrees_with_the_interval():
+    from aqrr.study import paired
+
+    x, y = _seeded_pairs()
+    est = paired.difference(x, y, n_resamples=1999)
+    assert est.side(0.0) == 1 and est.p(0.0) < 0.05
+    # A null value at the interval's edge has a p near 0.05; one at its centre a p near 1.
+    assert est.p(est.est.low) == pytest.approx(0.05, abs=0.005)
+    assert est.p(est.est.value) > 0.9
+    again = paired.difference(x, y, n_resamples=1999)  # seeded: the same every time
+    assert again.est == est.est and np.array_equal(again.dist, est.dist)

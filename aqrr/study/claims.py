@@ -1,5 +1,10 @@
-"""The paper's claims, each checked against a study's numbers and given a verdict, and the report's opening
-summary of where ours and the paper's part. Computed from the tables of `aqrr.study.tables`, never typed.
+"""The paper's claims, each checked against a study's numbers and given a verdict, with the p-value the
+verdict rests on and whether it survives a Holm correction over all claims. Computed from the per-training
+measures of `aqrr.study.trainings` and the tables of `aqrr.study.tables`, never typed. The report's opening
+summary of where ours and the paper's part is in `aqrr.study.summary`.
+
+Every 'variant vs variant' verdict rests on paired comparisons over seeds (`aqrr.study.paired`); the
+unpaired P(better) is kept beside it as a second column.
 """
 
 from __future__ import annotations
@@ -8,69 +13,138 @@ import numpy as np
 import pandas as pd
 
 from aqrr.learning import variants
-from aqrr.study import stats
-from aqrr.study.tables import (
-    METRIC_LABELS,
-    Options,
-    count_word,
-    improvement,
-    p_better_column,
-    time_per_training,
-    train_cache,
-)
-from aqrr.world.scenarios import SCENARIOS
+from aqrr.study import paired, stats
+from aqrr.study.tables import Options, count_word, improvement, time_per_training, train_cache
+from aqrr.study.trainings import STREAK
+from aqrr.world.scenarios import SCENARIOS, study_scenarios
 
 VERDICTS = {
-    "supported": "our means point the paper's way and every 95% CI excludes no effect",
-    "not significant": "our means point the paper's way, but not every 95% CI excludes no effect",
-    "not supported": "some mean of ours points the other way (no CI excluding it), or the paper's figure "
-    "lies outside our 95% CI",
-    "contradicted": "some mean of ours points the other way and its 95% CI excludes no effect",
-    "inconclusive": "our 95% CI contains the paper's figure, but also no effect at all",
+    "supported": "every paired 95% CI lies on the paper's side of no effect (for a claimed size, it also "
+    "contains the paper's figure); for 'all reach the goal', every greedy success rate is 100% and every "
+    "collision rate 0%",
+    "supported, larger effect": "a claimed size: our paired 95% CI lies above no effect and above the "
+    "paper's figure (ours larger)",
+    "partly supported": "a claim against several variants: some paired 95% CIs lie on the paper's side of "
+    "no effect, the others contain it, none lies on the other side",
+    "no difference": "every paired 95% CI contains no effect (for a claimed size, it also excludes the "
+    "paper's figure)",
+    "inconclusive": "a claimed size: our paired 95% CI contains both no effect and the paper's figure",
+    "not supported": "a claimed size: our paired 95% CI lies above no effect but below the paper's figure "
+    "(ours smaller); or some greedy success rate is below 100% or collision rate above 0%",
+    "contradicted": "some paired 95% CI lies on the other side of no effect",
+    "not testable here": "the measurement cannot be made in this setup: the paper's per-training times (a "
+    "variant's seeds train as one batch, so there is one wall-clock figure per variant and no time per "
+    "training), or a comparison with fewer than two seeds where both variants have a value",
 }
+REJECTING = ("supported", "supported, larger effect", "not supported", "contradicted")
+"""The verdicts that rest on a CI excluding a value; the others reject nothing, so a multiplicity
+correction cannot change them."""
+TIME_UNTESTABLE = (
+    "a variant's seeds train together as one batch, so a training has no wall time of its own; the one "
+    "batched wall-clock figure per variant cannot test the paper's per-training times"
+)
+"""Why the time claims are not testable here, in one line."""
+COLUMNS = ["claim", "verdict", "evidence", "unpaired", "p_value", "holm_p", "survives_holm"]
 
 # The paper's attributions of a gain to one of AQRR's components, each tested with the ablation variant
 # that has that component alone: (variant, per-training metric, higher is better, what the paper says).
-# The time attribution is a separate claim: time has one measurement per variant, no per-training values.
+# Steps are judged on the episodes that reached the goal (`aqrr.study.trainings`); the literal figure is
+# given beside them.
 PAPER_ATTRIBUTIONS = (
-    ("prio_only", "average_steps", False, "reduces the average steps"),
+    ("prio_only", "success_steps", False, "reduces the average steps"),
     ("redist_only", "return_std", False, "makes late training more stable"),
 )
 PAPER_TIME_ATTRIBUTION = ("avg_only", "the averaged target (avg only)", "avg only")
 """The variant the paper credits with the shorter time, how the claim names it, and how its evidence does."""
 
 
-def _verdict(target: pd.Series, others: dict[str, pd.Series], higher: bool, opt: Options) -> tuple[str, str]:
-    """The paper's way is target's mean beating every other's. 'supported' when it does and every
-    P(better) has its CI above 1/2; 'not significant' when it does but not every P's CI is; 'contradicted'
-    when some other beats it with that P's CI below 1/2; otherwise 'not supported'."""
+def _row(claim: str, verdict: str, evidence: str, unpaired: str = "", p: float = float("nan")) -> dict:
+    return {"claim": claim, "verdict": verdict, "evidence": evidence, "unpaired": unpaired, "p_value": p}
+
+
+def compare(target: pd.Series, others: dict[str, pd.Series], higher: bool, opt: Options) -> dict:
+    """Verdict, p-value and evidence of 'target beats every one of others' from paired differences over
+    seeds (target minus other; `higher` says which way is the paper's).
+
+    The p-value is the one the verdict rests on: for 'supported' (and for a verdict that rejects nothing)
+    the largest of the comparisons' p, since every one must hold (an intersection-union test); for
+    'contradicted' the smallest among the comparisons whose CI lies the other way, since one suffices.
+    """
     sign = 1 if higher else -1
-    ps = {v: stats.prob_improvement_ci([(sign * target, sign * o)], **opt.boot) for v, o in others.items()}
-    means = {v: o.mean() for v, o in others.items()}
-    best = all(sign * target.mean() > sign * m for m in means.values())
-    evidence = ", ".join(f"P(better than {variants.label(v)}) = {p}" for v, p in ps.items())
-    if best:
-        return ("supported" if all(p.low > 0.5 for p in ps.values()) else "not significant"), evidence
-    beaten = [v for v, m in means.items() if sign * target.mean() < sign * m]
-    return ("contradicted" if any(ps[v].high < 0.5 for v in beaten) else "not supported"), evidence
+    tests = {v: paired.difference(target, o, **opt.boot) for v, o in others.items()}
+    sides = {v: sign * t.side(0.0) for v, t in tests.items()}
+    ps = {v: t.p(0.0) for v, t in tests.items()}
+    evidence = ", ".join(f"{variants.label(v)} {t.fmt()}" for v, t in tests.items())
+    unpaired = ", ".join(
+        f"P(better than {variants.label(v)}) = "
+        + str(stats.prob_improvement_ci([(sign * target, sign * o)], **opt.boot))
+        for v, o in others.items()
+    )
+    if not all(t.ok for t in tests.values()):
+        verdict, p = "not testable here", float("nan")
+    elif any(x < 0 for x in sides.values()):
+        verdict, p = "contradicted", min(ps[v] for v, x in sides.items() if x < 0)
+    else:
+        n_for = sum(x > 0 for x in sides.values())
+        verdict = (
+            "supported" if n_for == len(sides) else ("no difference" if not n_for else "partly supported")
+        )
+        p = max(ps.values())
+    return {"verdict": verdict, "p_value": p, "evidence": evidence, "unpaired": unpaired}
+
+
+def _compare_row(claim: str, target, others, higher: bool, opt: Options, name: str, note: str = "") -> dict:
+    c = compare(target, others, higher, opt)
+    evidence = f"{note}paired difference, {name} minus: {c['evidence']}"
+    return _row(claim, c["verdict"], evidence, c["unpaired"], c["p_value"])
 
 
 def claims(
     study, opt: Options, evaluation: pd.DataFrame | None = None, improvements: pd.DataFrame | None = None
 ) -> pd.DataFrame:
-    """The paper's claims, each checked against our data. Returns claim, verdict, evidence."""
+    """The paper's claims, each checked against our data: claim, verdict, evidence (paired), unpaired (the
+    unpaired P(better) or CI), the p-value the verdict rests on, its Holm-adjusted p over every claim with
+    a p-value, and whether a verdict that rejects something survives that correction at `paired.ALPHA`."""
     cache = train_cache(study, opt)
     improvements = improvement(study, opt) if improvements is None else improvements
     out = []
-    for s in SCENARIOS:
+    for s in study_scenarios():
         out += _method_claims(study, cache, s, opt, evaluation, improvements)
-    for s in SCENARIOS:
+    for s in study_scenarios():
         out += _attribution_claims(study, cache, s, opt)
-    return pd.DataFrame(out, columns=["claim", "verdict", "evidence"])
+    df = pd.DataFrame(out, columns=COLUMNS[:5])
+    df["holm_p"] = paired.holm(df["p_value"].to_numpy())
+    rejects = df["verdict"].isin(REJECTING) & df["holm_p"].notna()
+    survives = np.where(df["holm_p"] < paired.ALPHA, "yes", "no")
+    df["survives_holm"] = np.where(rejects, survives, "n/a")
+    return df[COLUMNS]
 
 
-def _claim(claim: str, verdict: str, evidence: str) -> dict:
-    return {"claim": claim, "verdict": verdict, "evidence": evidence}
+def _times(study, s: str, vs) -> str:
+    return ", ".join(f"{variants.label(v)} {time_per_training(study[(s, v)]):.3g} s" for v in vs)
+
+
+def _censored(cache, s: str, vs) -> str:
+    counts = ", ".join(f"{variants.label(v)} {int(cache[(s, v)]['streak_censored'].sum())}" for v in vs)
+    return f"trainings censored (never {STREAK} in a row): {counts}; "
+
+
+def _literal_steps(cache, s: str, target: str, others, opt: Options) -> str:
+    """The literal steps (all last episodes) beside a success-steps verdict: paired and the success rates."""
+    pt = cache[(s, target)]
+    steps = "average_steps"
+    lit = ", ".join(
+        f"{variants.label(v)} {paired.difference(pt[steps], cache[(s, v)][steps], **opt.boot).fmt()}"
+        for v in others
+    )
+    rates = ", ".join(f"{variants.label(v)} {cache[(s, v)]['success'].mean():.1%}" for v in (*others, target))
+    n = ", ".join(
+        f"{variants.label(v)} {cache[(s, v)]['success_steps'].notna().sum()}" for v in (*others, target)
+    )
+    return (
+        f"; Formula 14 literal (all last episodes), paired, {variants.label(target)} minus: {lit}; success "
+        f"rate over those episodes: {rates}; trainings with a success-steps value: {n}"
+    )
 
 
 def _method_claims(study, cache, s: str, opt: Options, evaluation, improvements) -> list[dict]:
@@ -83,83 +157,128 @@ def _method_claims(study, cache, s: str, opt: Options, evaluation, improvements)
     if aq not in have or len(have) < 2:
         return []
     others = [v for v in have if v != aq]
-    times = {v: time_per_training(study[(s, v)]) for v in have}
-    fastest = min(times, key=times.get)
+
+    def vs(metric):
+        return cache[(s, aq)][metric], {v: cache[(s, v)][metric] for v in others}
+
     out = [
-        _claim(
+        _row(
             f"{s}: {name} has the shortest average time{ref}",
-            "supported" if fastest == aq else "not supported",
-            "one measurement per variant, no CI: "
-            + ", ".join(f"{variants.label(v)} {t:.3g} s" for v, t in times.items()),
-        )
+            "not testable here",
+            f"{TIME_UNTESTABLE}; measured, not comparable: {_times(study, s, have)}",
+        ),
+        _compare_row(
+            f"{s}: {name} first reaches the goal in {STREAK} consecutive episodes soonest (testable analogue "
+            "of the shortest average time)",
+            *vs("episodes_to_streak"),
+            False,
+            opt,
+            name,
+            _censored(cache, s, have),
+        ),
     ]
-    for metric, higher, what in (
-        ("average_steps", False, "the fewest average steps"),
-        ("average_return", True, "the highest average return"),
-        ("average_reward_per_step", True, "the highest average reward per step"),
-    ):
-        verdict, ev = _verdict(
-            cache[(s, aq)][metric], {v: cache[(s, v)][metric] for v in others}, higher, opt
-        )
-        out.append(_claim(f"{s}: {name} has {what}{ref}", verdict, ev))
-    out += _improvement_claims(improvements[improvements.scenario == s], s)
-    verdict, ev = _verdict(
-        cache[(s, aq)]["return_std"], {v: cache[(s, v)]["return_std"] for v in others}, False, opt
+    steps = _compare_row(
+        f"{s}: {name} has the fewest average steps{ref}",
+        *vs("success_steps"),
+        False,
+        opt,
+        name,
+        "steps of the last episodes that reached the goal; ",
     )
+    steps["evidence"] += _literal_steps(cache, s, aq, others, opt)
+    out.append(steps)
+    for metric, what in (
+        ("average_return", "the highest average return"),
+        ("average_reward_per_step", "the highest average reward per step"),
+    ):
+        out.append(_compare_row(f"{s}: {name} has {what}{ref}", *vs(metric), True, opt, name))
+    out += _improvement_claims(cache, improvements[improvements.scenario == s], s, opt)
     out.append(
-        _claim(
+        _compare_row(
             f"{s}: {name} is the most stable late in training" + (" (Figs. 6/9)" if table else ""),
-            verdict,
-            "per-training std of the return over the last episodes; " + ev,
+            *vs("return_std"),
+            False,
+            opt,
+            name,
+            "per-training std of the return over the last episodes (successes and failures mixed); ",
         )
     )
     if evaluation is not None and len(evaluation):
-        ev_s = evaluation[(evaluation.scenario == s) & evaluation.variant.isin(variants.paper_variants())]
-        rates = {r.variant: (r.success_rate.value, r.collision_rate.value) for r in ev_s.itertuples()}
-        ok = bool(rates) and all(sr == 1.0 and cr == 0.0 for sr, cr in rates.values())
-        n = count_word(len(variants.paper_variants()))
-        out.append(
-            _claim(
-                f"{s}: all {n} algorithms reach the goal without collision after training",
-                "supported" if ok else "not supported",
-                "greedy evaluation, success / collision rate: "
-                + ", ".join(f"{variants.label(v)} {sr:.1%} / {cr:.1%}" for v, (sr, cr) in rates.items()),
-            )
-        )
+        out.append(_greedy_claim(evaluation, s))
     return out
 
 
-def _improvement_claims(improvements: pd.DataFrame, s: str) -> list[dict]:
-    """Each variant's improvement over the baseline: that there is one, and that it is the paper's size."""
-    base = variants.label(variants.BASELINE)
+def _greedy_claim(evaluation: pd.DataFrame, s: str) -> dict:
+    ev_s = evaluation[(evaluation.scenario == s) & evaluation.variant.isin(variants.paper_variants())]
+    rates = {r.variant: (r.success_rate.value, r.collision_rate.value) for r in ev_s.itertuples()}
+    ok = bool(rates) and all(sr == 1.0 and cr == 0.0 for sr, cr in rates.values())
+    n = count_word(len(variants.paper_variants()))
+    return _row(
+        f"{s}: all {n} algorithms reach the goal without collision after training",
+        "supported" if ok else "not supported",
+        "greedy evaluation, success / collision rate: "
+        + ", ".join(f"{variants.label(v)} {sr:.1%} / {cr:.1%}" for v, (sr, cr) in rates.items()),
+    )
+
+
+def _improvement_claims(cache, improvements: pd.DataFrame, s: str, opt: Options) -> list[dict]:
+    """Each variant's improvement over the baseline: that there is one, and that it is the paper's size;
+    both judged on the paired ratio of means over seeds."""
+    base = variants.BASELINE
+    rps = "average_reward_per_step"
     out = []
     for _, r in improvements.iterrows():
-        if np.isnan(r.ours_pct):
+        if np.isnan(r.ours_pct) or (s, r.variant) not in cache or (s, base) not in cache:
             continue
-        ci = f"{r.ours_pct:.2f}% [{r.ci_low:.2f}, {r.ci_high:.2f}]"
-        if r.ci_low > 0:
-            verdict = "supported"
-        elif r.ours_pct > 0:
-            verdict = "not significant"
-        else:
-            verdict = "contradicted" if r.ci_high < 0 else "not supported"
+        pair = paired.ratio_pct(cache[(s, r.variant)][rps], cache[(s, base)][rps], **opt.boot)
+        unpaired = f"unpaired {r.ours_pct:.2f}% [{r.ci_low:.2f}, {r.ci_high:.2f}]"
         name = variants.label(r.variant)
-        out.append(_claim(f"{s}: {name} improves reward per step over {base}", verdict, f"ours {ci}"))
-        if np.isnan(r.paper_pct):  # the paper states no figure for this scenario or variant
-            continue
-        inside = bool(r.ci_low <= r.paper_pct <= r.ci_high)
-        where = "inside" if inside else ("below" if r.paper_pct < r.ci_low else "above")
-        tables_where = "inside" if r.ci_low <= r.paper_pct_from_tables <= r.ci_high else "outside"
+        direction = {1: "supported", 0: "no difference", -1: "contradicted"}[pair.side(0.0)]
         out.append(
-            _claim(
-                f"{s}: {name} improves it by about {r.paper_pct:.2f}% (the paper's figure)",
-                ("supported" if r.ci_low > 0 else "inconclusive") if inside else "not supported",
-                f"the paper's {r.paper_pct:.2f}% is {where} our 95% CI {ci}"
-                + ("" if inside else f" (ours {'larger' if where == 'below' else 'smaller'})")
-                + f"; its Tables 2/3 give {r.paper_pct_from_tables:.2f}%, {tables_where} it",
+            _row(
+                f"{s}: {name} improves reward per step over {variants.label(base)}",
+                direction if pair.ok else "not testable here",
+                f"paired {pair.fmt(2, '%')}",
+                unpaired,
+                pair.p(0.0),
             )
         )
+        if not np.isnan(r.paper_pct):  # the paper states a figure for this scenario and variant
+            out.append(_size_claim(s, name, r, pair, unpaired))
     return out
+
+
+def size_verdict(pair: paired.Paired, figure: float) -> tuple[str, float]:
+    """Verdict and p-value of 'the improvement is about `figure`' (a positive %) from its paired CI: the p
+    is that of no effect, and where the verdict also rests on excluding the figure, the larger of the two."""
+    p0, pf = pair.p(0.0), pair.p(figure)
+    if not pair.ok:
+        return "not testable here", float("nan")
+    side0 = pair.side(0.0)
+    if side0 < 0:
+        return "contradicted", p0
+    if pair.est.contains(figure):
+        return ("supported" if side0 > 0 else "inconclusive"), p0
+    if figure < pair.est.low:
+        return "supported, larger effect", max(p0, pf)
+    return ("not supported", max(p0, pf)) if side0 > 0 else ("no difference", p0)
+
+
+def _size_claim(s: str, name: str, r, pair: paired.Paired, unpaired: str) -> dict:
+    verdict, p = size_verdict(pair, r.paper_pct)
+    e = pair.est
+    where = "inside" if e.contains(r.paper_pct) else ("below" if r.paper_pct < e.low else "above")
+    tables_where = "inside" if e.contains(r.paper_pct_from_tables) else "outside"
+    unpaired_where = "inside" if r.ci_low <= r.paper_pct <= r.ci_high else "outside"
+    return _row(
+        f"{s}: {name} improves it by about {r.paper_pct:.2f}% (the paper's figure)",
+        verdict,
+        f"the paper's {r.paper_pct:.2f}% is {where} our paired 95% CI {pair.fmt(2, '%')}"
+        + ("" if where == "inside" else f" (ours {'larger' if where == 'below' else 'smaller'})")
+        + f"; its Tables 2/3 give {r.paper_pct_from_tables:.2f}%, {tables_where} it",
+        f"{unpaired}, the paper's figure {unpaired_where} it",
+        p,
+    )
 
 
 def _attribution_claims(study, cache, s: str, opt: Options) -> list[dict]:
@@ -171,55 +290,38 @@ def _attribution_claims(study, cache, s: str, opt: Options) -> list[dict]:
     out = []
     v, claimed, evidenced = PAPER_TIME_ATTRIBUTION
     if (s, v) in study:
-        ta, td = time_per_training(study[(s, v)]), time_per_training(study[(s, base)])
         out.append(
-            _claim(
+            _row(
                 f"{s}: {claimed} shortens the average time versus {name}",
-                "supported" if ta < td else "not supported",
-                f"one measurement each, no CI: {evidenced} {ta:.3g} s, {name} {td:.3g} s",
+                "not testable here",
+                f"{TIME_UNTESTABLE}; measured, not comparable: {_times(study, s, (v, base))}",
+            )
+        )
+        out.append(
+            _compare_row(
+                f"{s}: {claimed} reaches the goal in {STREAK} consecutive episodes sooner than {name} "
+                "(testable analogue of the shorter time)",
+                cache[(s, v)]["episodes_to_streak"],
+                {base: cache[(s, base)]["episodes_to_streak"]},
+                False,
+                opt,
+                evidenced,
+                _censored(cache, s, (v, base)),
             )
         )
     for v, metric, higher, what in PAPER_ATTRIBUTIONS:
-        if (s, v) in cache:
-            verdict, ev = _verdict(cache[(s, v)][metric], {base: cache[(s, base)][metric]}, higher, opt)
-            out.append(_claim(f"{s}: {variants.label(v)} {what} versus {name}", verdict, ev))
+        if (s, v) not in cache:
+            continue
+        row = _compare_row(
+            f"{s}: {variants.label(v)} {what} versus {name}",
+            cache[(s, v)][metric],
+            {base: cache[(s, base)][metric]},
+            higher,
+            opt,
+            variants.label(v),
+            "steps of the last episodes that reached the goal; " if metric == "success_steps" else "",
+        )
+        if metric == "success_steps":
+            row["evidence"] += _literal_steps(cache, s, v, (base,), opt)
+        out.append(row)
     return out
-
-
-def summary(tables: dict[str, pd.DataFrame], abl: pd.DataFrame) -> list[str]:
-    """Where our numbers and the paper's part, as Markdown bullets computed from Tables 2/3 and the
-    ablation (the report opens with them)."""
-    lines = []
-    for m in ("average_return", "average_steps", "average_reward_per_step"):
-        rows = pd.concat([t[t.metric == m] for t in tables.values()]).dropna(
-            subset=["ours", "ci_low", "paper"]
-        )
-        if not len(rows):
-            continue
-        below, above = int((rows.paper < rows.ci_low).sum()), int((rows.paper > rows.ci_high).sum())
-        diff = 100 * (rows.ours / rows.paper - 1)
-        lines.append(
-            f"- {METRIC_LABELS[m].capitalize()}: the paper's value lies outside our 95% CI in "
-            f"{below + above} of {len(rows)} columns of Tables 2 and 3 (ours higher in {below}, lower in "
-            f"{above}); ours differs from the paper's by {diff.min():+.0f}% to {diff.max():+.0f}%."
-        )
-    singles, aq, p = variants.names("ablation"), variants.method(), p_better_column()
-    for s in SCENARIOS:
-        sub = abl[abl.scenario == s].set_index("variant")
-        if aq not in sub.index or not any(v in sub.index for v in singles):
-            continue
-        rps = sub["average_reward_per_step"]
-        best = max((v for v in singles if v in sub.index), key=lambda v: rps[v].value)
-        worse = [v for v in singles if v in sub.index and sub.loc[v, p].value < 0.5]
-        below = ", ".join(f"{variants.label(v)} {sub.loc[v, p]}" for v in worse)
-        lines.append(
-            f"- {s}, ablation: the best single switch by mean reward per step is {variants.label(best)}, "
-            f"{rps[best]}, against {rps[aq]} for {variants.label(aq)} with all three"
-            + (
-                f"; P(better than {variants.label(variants.BASELINE)}) is below 1/2 for {below}"
-                if worse
-                else ""
-            )
-            + "."
-        )
-    return lines

@@ -10,7 +10,7 @@ import numpy as np
 
 from aqrr.learning import variants
 from aqrr.study.plotting import plot_learning_curves, plot_paths_on_map
-from aqrr.world.scenarios import SCENARIOS
+from aqrr.world.scenarios import SCENARIOS, study_scenarios
 
 
 def figure_learning_curves(study, scenario: str, names, seed: int = 0, n_resamples: int = 2000):
@@ -95,8 +95,9 @@ def figure_optimality(study):
     per scenario."""
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(SCENARIOS), figsize=(6 * len(SCENARIOS), 4.5), squeeze=False)
-    for ax, s in zip(axes.ravel(), SCENARIOS, strict=True):
+    shown = study_scenarios()
+    fig, axes = plt.subplots(1, len(shown), figsize=(6 * len(shown), 4.5), squeeze=False)
+    for ax, s in zip(axes.ravel(), shown, strict=True):
         vs = [v for v in variants.VARIANTS if (s, v) in study and study[(s, v)].eval is not None]
         data = [study[(s, v)].eval["optimality_ratio"].dropna().to_numpy() for v in vs]
         keep = [i for i, d in enumerate(data) if len(d)]

@@ -6,10 +6,11 @@ A study folder holds, for every (scenario, variant) that the train notebook ran:
                                       the greedy evaluation and the stage's wall times
     <runs>/<scenario>/<variant>.ipynb the executed train notebook (papermill's metadata gives its wall time)
 
-The scenarios and variants are the registries' (`aqrr.world.scenarios.SCENARIOS`,
-`aqrr.learning.variants.study_variants`). The tables are computed in `aqrr.study.tables`, the claims
-checked in `aqrr.study.claims` and the figures drawn in `aqrr.study.figures`; this module loads the folder
-and writes them, with README.md rendered from `aqrr/data/report_readme.md.j2`.
+The scenarios and variants are the registries' main-study ones (`aqrr.world.scenarios.study_scenarios`,
+`aqrr.learning.variants.study_variants`). The tables are computed in `aqrr.study.tables` (the greedy
+evaluation by detour in `aqrr.study.difficulty`), the claims checked in `aqrr.study.claims`, the opening
+summary written by `aqrr.study.summary` and the figures drawn in `aqrr.study.figures`; this module loads the
+folder and writes them, with README.md rendered from `aqrr/data/report_readme.md.j2`.
 """
 
 from __future__ import annotations
@@ -25,10 +26,12 @@ import pandas as pd
 
 from aqrr.learning import rundir, variants
 from aqrr.learning.rundir import RunDir
-from aqrr.study import claims, figures, tables
+from aqrr.study import claims, difficulty, figures, summary, tables
 from aqrr.study.machine import machine_info
+from aqrr.study.paired import ALPHA
 from aqrr.study.tables import Options
-from aqrr.world.scenarios import SCENARIOS
+from aqrr.study.trainings import STREAK
+from aqrr.world.scenarios import SCENARIOS, study_scenarios
 
 __all__ = ["Options", "Run", "load_run", "load_study", "render_notebooks", "render_readme", "write_report"]
 
@@ -93,7 +96,7 @@ def load_study(runs_dir: str | Path) -> dict[tuple[str, str], Run]:
     runs_dir = Path(runs_dir)
     found = {
         (s, v): load_run(runs_dir, s, v)
-        for s in SCENARIOS
+        for s in study_scenarios()
         for v in variants.study_variants()
         if _has_run(runs_dir, s, v)
     }
@@ -177,21 +180,26 @@ def write_report(
     study = load_study(runs_dir)
     paper = tables.paper_tables()
 
-    results = {s: tables.paper_comparison(study, s, opt, paper) for s in SCENARIOS}
+    results = {s: tables.paper_comparison(study, s, opt, paper) for s in study_scenarios()}
     md = {
         "results": {
-            s: w.table(sc.table_name, results[s], tables.paper_comparison_markdown(results[s]))
-            for s, sc in SCENARIOS.items()
+            s: w.table(SCENARIOS[s].table_name, results[s], tables.paper_comparison_markdown(results[s]))
+            for s in study_scenarios()
         }
     }
     imp = tables.improvement(study, opt, paper)
     md["improvement"] = w.table(f"improvement_over_{variants.BASELINE}", imp)
     abl = tables.ablation(study, opt)
-    md["ablation"] = w.table("ablation", abl)
+    md["ablation"] = w.table("ablation", abl, tables.ablation_markdown(abl))
     ev = tables.greedy_evaluation(study, opt)
     md["evaluation"] = w.table("greedy_evaluation", ev)
+    detours = difficulty.detour_summary(study)
+    by_detour, detour_diffs = difficulty.greedy_by_detour(study, opt)
+    md["detours"] = w.table("detour_maps", detours) if len(detours) else ""
+    md["by_detour"] = w.table("greedy_by_detour", by_detour) if len(by_detour) else ""
+    md["by_detour_paired"] = w.table("greedy_by_detour_paired", detour_diffs) if len(detour_diffs) else ""
     cl = claims.claims(study, opt, ev, imp)
-    md["claims"] = w.table("claims", cl)
+    md["claims"] = w.table("claims", cl, tables.to_markdown(cl, digits=4))  # p-values need the 4th digit
     figs = _figures(study, opt, w)
 
     notebooks = sorted(runs_dir.glob("*/*.ipynb"))
@@ -201,7 +209,11 @@ def write_report(
     report_s = time.time() - started
     tm = pd.concat([tm, pd.DataFrame([{"stage": "report", "wall_s": report_s}])], ignore_index=True)
     md["wall_time"] = w.table("wall_time", tm, tables.timing_markdown(tm))
-    gist = claims.summary(results, abl)
+    gist = {
+        "lines": summary.summary(results, abl, detours, detour_diffs),
+        "categories": summary.by_category(cl),
+        "holm": summary.holm_note(cl),
+    }
     values = _readme_values(study, opt, md=md, figs=figs, cl=cl, tm=tm, html=html, paper=paper, gist=gist)
     path = out / "README.md"
     path.write_text(render_readme(values))
@@ -212,7 +224,8 @@ def _figures(study, opt: Options, w: _Writer) -> dict[str, str]:
     """Every figure of the report, written; name -> its Markdown ("(no data)" where there is none)."""
     figs = {}
     boot = {"seed": opt.seed, "n_resamples": opt.n_resamples}
-    for s, sc in SCENARIOS.items():
+    for s in study_scenarios():
+        sc = SCENARIOS[s]
         for name, vs in (
             ("learning_curves", variants.paper_variants()),
             ("learning_curves_ablation", variants.ablation_variants()),
@@ -267,7 +280,8 @@ def _scenario_values(s: str, md: dict, figs: dict) -> dict:
 
 def _readme_values(study, opt: Options, *, md, figs, cl, tm, html, paper, gist) -> dict:
     """The one mapping README.md's template renders: `md` the tables' Markdown, `figs` the figures', `cl`
-    the claims, `tm` the wall times, `html` the rendered notebooks, `gist` the opening summary."""
+    the claims, `tm` the wall times, `html` the rendered notebooks, `gist` the opening summary (its lines,
+    the claims by verdict category, the Holm note)."""
     from aqrr.world.env import GOAL_RADIUS
 
     any_run = next(iter(study.values()))
@@ -285,22 +299,31 @@ def _readme_values(study, opt: Options, *, md, figs, cl, tm, html, paper, gist) 
         "random_maps_shown": opt.random_maps_shown,
         "gist": gist,
         "verdicts": claims.VERDICTS,
+        "alpha": ALPHA,
+        "streak": STREAK,
+        "detour_edges": difficulty.bin_labels(),
         "verdicts_counted": {v: counts.get(v, 0) for v in claims.VERDICTS},
         "claim_count": len(cl),
         "baseline": variants.label(variants.BASELINE),
         "method": variants.method(),
+        "method_label": variants.label(variants.method()),
         "pooled": tables.POOLED,
-        "scenario_count": tables.count_word(len(SCENARIOS)),
+        "scenario_count": tables.count_word(len(study_scenarios())),
         "paper_variant_count": tables.count_word(len(variants.paper_variants())),
-        "scenarios": [_scenario_values(s, md, figs) for s in SCENARIOS],
+        "scenarios": [_scenario_values(s, md, figs) for s in study_scenarios()],
         "improvement": md["improvement"],
         "ablation": md["ablation"],
         "evaluation": md["evaluation"],
+        "detours": md["detours"],
+        "by_detour": md["by_detour"],
+        "by_detour_paired": md["by_detour_paired"],
         "claims_table": md["claims"],
         "wall_time": md["wall_time"],
-        "eval_maps": [(s, n_eval[s]) for s in SCENARIOS if s in n_eval],
+        "eval_maps": [(s, n_eval[s]) for s in study_scenarios() if s in n_eval],
         "held_out": [
-            (s, _held_out(sc.held_out_base)) for s, sc in SCENARIOS.items() if sc.held_out_base is not None
+            (s, _held_out(SCENARIOS[s].held_out_base))
+            for s in study_scenarios()
+            if SCENARIOS[s].held_out_base is not None
         ],
         "goal_radius": GOAL_RADIUS,
         "optimality_ratio": figs["optimality_ratio"],
@@ -311,5 +334,5 @@ def _readme_values(study, opt: Options, *, md, figs, cl, tm, html, paper, gist) 
         "workers": _train_parameter(study, "workers", "1"),
         "paper_consistency": tables.paper_consistency(paper),
         "notebooks": html,
-        "recording_example": f"{next(iter(SCENARIOS))}/{variants.method()}",
+        "recording_example": f"{study_scenarios()[0]}/{variants.method()}",
     }

@@ -9,7 +9,8 @@ Metric definitions (paper §4.1(4); see docs/study.md for the reasoning):
 - average time is the wall time of the batch divided by the number of trainings in it (one measurement,
   no CI): our seeds train together, so a training has no wall time of its own.
 
-The scenarios and variants come from their registries (`aqrr.world.scenarios.SCENARIOS`,
+The scenarios (the main study's, `study_scenarios`) and variants come from their registries
+(`aqrr.world.scenarios.SCENARIOS`,
 `aqrr.learning.variants.VARIANTS`), read when a table is made, so one registered later has its rows too.
 A study is a dict (scenario, variant) -> run, where a run has .episodes, .metrics, .eval, .stage and
 .notebook (`aqrr.study.report.Run`).
@@ -24,9 +25,9 @@ import numpy as np
 import pandas as pd
 
 from aqrr.learning import variants
-from aqrr.study import stats
-from aqrr.study.stats import per_training
-from aqrr.world.scenarios import SCENARIOS
+from aqrr.study import paired, stats
+from aqrr.study.trainings import STREAK, per_training
+from aqrr.world.scenarios import SCENARIOS, study_scenarios
 
 # The % improvements over the baseline in reward per step as the paper's text states them (§4.2, after
 # Tables 2 and 3), by paper table. They are not what its tables give (`paper_pct_from_tables` in
@@ -36,10 +37,28 @@ PAPER_IMPROVEMENT = {
     3: {"ms_ddqn": 3.50, "ecms_ddqn": 5.59, "aqrr": 8.33},
 }
 METRICS = ("average_time_s", "average_return", "average_steps", "average_reward_per_step")
+"""The paper's four figures of Tables 2 and 3."""
+TABLE_METRICS = (
+    "average_time_s",
+    "episodes_to_streak",
+    "episodes_to_streak_censored",
+    "average_return",
+    "average_steps",
+    "success_steps",
+    "success_rate",
+    "average_reward_per_step",
+)
+"""The rows of our Tables 2 and 3: the paper's four and, beside them, the time analogue with its censored
+count, the steps of successful episodes and the success rate (the paper has no figure of these)."""
+COLUMN = {"success_rate": "success"}
+"""A table metric's column in the per-training frame, where the two names differ."""
 METRIC_LABELS = {
-    "average_time_s": "average time (s)",
+    "average_time_s": "average time (s; batch wall clock, not comparable)",
+    "episodes_to_streak": f"episodes to {STREAK} goals in a row (time analogue)",
     "average_return": "average return",
-    "average_steps": "average steps",
+    "average_steps": "average steps (all last episodes, Formula 14)",
+    "success_steps": "average steps (last episodes that reached the goal)",
+    "success_rate": "success rate (last episodes)",
     "average_reward_per_step": "average reward per step",
 }
 POOLED = "both"
@@ -60,6 +79,11 @@ class Options:
 
 def p_better_column() -> str:
     return f"p_better_than_{variants.BASELINE}"
+
+
+def paired_column() -> str:
+    """The ablation's paired difference in reward per step against the baseline."""
+    return f"paired_diff_vs_{variants.BASELINE}"
 
 
 def count_word(n: int) -> str:
@@ -120,21 +144,26 @@ def train_cache(study, opt: Options) -> dict:
 
 
 def paper_comparison(study, scenario: str, opt: Options, paper: pd.DataFrame | None = None) -> pd.DataFrame:
-    """The scenario's Table 2 or 3, long form: a row per (metric, variant), ours with CI and the paper's
-    (NaN for a scenario the paper has no table of)."""
+    """The scenario's Table 2 or 3, long form: a row per (metric, variant) of `TABLE_METRICS`, ours with CI
+    and n (the trainings with a value: a training with no successful last episode has no success steps),
+    and the paper's (NaN for a metric or scenario the paper has no figure of)."""
     paper = paper_tables() if paper is None else paper
     rows = []
     for v in variants.paper_variants():
         run = study.get((scenario, v))
         pt = per_training(run.episodes, opt.last) if run else None
-        for m in METRICS:
+        for m in TABLE_METRICS:
             if run is None:
                 est = stats.NAN
             elif m == "average_time_s":
                 t = time_per_training(run)
                 est = stats.Estimate(t, np.nan, np.nan, int(run.episodes["seed"].nunique()))
-            else:
+            elif m == "episodes_to_streak_censored":
+                est = stats.Estimate(float(pt["streak_censored"].sum()), np.nan, np.nan, len(pt))
+            elif m in METRICS:
                 est = stats.mean_ci(pt[m], **opt.boot)
+            else:
+                est = mean_with_count(pt[COLUMN.get(m, m)], opt)
             rows.append(
                 {
                     "metric": m,
@@ -150,14 +179,39 @@ def paper_comparison(study, scenario: str, opt: Options, paper: pd.DataFrame | N
 
 
 def paper_comparison_markdown(df: pd.DataFrame) -> str:
-    """Ours beside the paper's, a column pair per variant; no paper column where the paper has no figure."""
+    """Ours beside the paper's, a column pair per variant; no paper column where the paper has no figure.
+    The censored count joins the time analogue's cell, and a cell over fewer trainings than the table's
+    says how many."""
     cols = {}
+    shown = [m for m in TABLE_METRICS if m != "episodes_to_streak_censored"]
     for v in variants.paper_variants():
         sub = df[df.variant == v].set_index("metric")
-        cols[f"{variants.label(v)} (ours)"] = [_fmt_row(sub.loc[m]) for m in METRICS]
+        trainings = sub.loc["average_return", "n"]
+        cells = []
+        for m in shown:
+            cell = _fmt_row(sub.loc[m])
+            if m == "episodes_to_streak" and not np.isnan(sub.loc[m, "ours"]):
+                cell += f" ({sub.loc['episodes_to_streak_censored', 'ours']:.0f} censored)"
+            elif sub.loc[m, "n"] < trainings:
+                cell += f" (n = {sub.loc[m, 'n']})"
+            cells.append(cell)
+        cols[f"{variants.label(v)} (ours)"] = cells
         if sub["paper"].notna().any():
-            cols[f"{variants.label(v)} (paper)"] = [f"{sub.loc[m, 'paper']:.3f}" for m in METRICS]
-    return pd.DataFrame(cols, index=[METRIC_LABELS[m] for m in METRICS]).to_markdown()
+            cols[f"{variants.label(v)} (paper)"] = [_fmt_paper(sub.loc[m, "paper"]) for m in shown]
+    return pd.DataFrame(cols, index=[METRIC_LABELS[m] for m in shown]).to_markdown()
+
+
+def mean_with_count(x: pd.Series, opt: Options) -> stats.Estimate:
+    """`stats.mean_ci` with n the trainings that have a value, and a lone value kept (without a CI) where
+    `stats.mean_ci` needs two to resample."""
+    est, n = stats.mean_ci(x, **opt.boot), int(x.notna().sum())
+    if n == 1:
+        return stats.Estimate(float(x.mean()), np.nan, np.nan, 1)
+    return stats.Estimate(est.value, est.low, est.high, n)
+
+
+def _fmt_paper(x: float) -> str:
+    return "" if np.isnan(x) else f"{x:.3f}"
 
 
 def _fmt_row(r) -> str:
@@ -170,22 +224,25 @@ def _fmt_row(r) -> str:
 
 def improvement(study, opt: Options, paper: pd.DataFrame | None = None) -> pd.DataFrame:
     """% improvement over the baseline in average reward per step: ours (ratio of means, with CI), the
-    paper's as its text states it, and as its own Tables 2 and 3 give it."""
+    paper's as its text states it, and as its own Tables 2 and 3 give it; then the same ratio over the
+    seeds both variants have with a paired CI (seeds resampled with their pairs), its pairs and its
+    bootstrap p-value against no improvement (`aqrr.study.paired`), which the claims use."""
     paper = paper_tables() if paper is None else paper
     cache = train_cache(study, opt)
     rps = "average_reward_per_step"
     rows = []
-    for s in SCENARIOS:
+    for s in study_scenarios():
         base = cache.get((s, variants.BASELINE))
         for v in variants.paper_variants():
             if v == variants.BASELINE:
                 continue
             cur = cache.get((s, v))
             if base is None or cur is None:
-                est = stats.NAN
+                est, pair = stats.NAN, paired.NAN
             else:
                 r = stats.ratio_ci(cur[rps], base[rps], **opt.boot)
                 est = stats.Estimate(100 * (r.value - 1), 100 * (r.low - 1), 100 * (r.high - 1), r.n)
+                pair = paired.ratio_pct(cur[rps], base[rps], **opt.boot)
             from_tables = _paper(paper, s, rps, v) / _paper(paper, s, rps, variants.BASELINE)
             rows.append(
                 {
@@ -196,6 +253,11 @@ def improvement(study, opt: Options, paper: pd.DataFrame | None = None) -> pd.Da
                     "ci_high": est.high,
                     "paper_pct": _paper_improvement(s, v),
                     "paper_pct_from_tables": 100 * (from_tables - 1),
+                    "paired_pct": pair.est.value,
+                    "paired_ci_low": pair.est.low,
+                    "paired_ci_high": pair.est.high,
+                    "paired_n": pair.est.n,
+                    "paired_p": pair.p(0.0),
                 }
             )
     return pd.DataFrame(rows)
@@ -206,16 +268,18 @@ def ablation(study, opt: Options) -> pd.DataFrame:
     scenario).
 
     P(variant > baseline) compares per-training average reward per step; the pooled P is the mean over
-    scenarios.
+    scenarios. After those columns: the success rate and the steps of successful episodes over the same
+    last episodes, the time analogue with its censored count, and the paired difference in reward per step
+    against the baseline with its p-value (per scenario only: pooled, it would mix scales as the IQM would).
     """
     cache = train_cache(study, opt)
     base, rps = variants.BASELINE, "average_reward_per_step"
     rows = []
     for v in variants.ablation_variants():
-        for s in (*SCENARIOS, POOLED):
+        for s in (*study_scenarios(), POOLED):
             if s == POOLED and v == base:  # its only pooled figure would be P against itself
                 continue
-            scen = tuple(SCENARIOS) if s == POOLED else (s,)
+            scen = study_scenarios() if s == POOLED else (s,)
             have = [x for x in scen if (x, v) in cache]
             if not have:
                 continue
@@ -232,8 +296,41 @@ def ablation(study, opt: Options) -> pd.DataFrame:
             pairs = [(cache[(x, v)][rps], cache[(x, base)][rps]) for x in have if (x, base) in cache]
             better = pairs and v != base  # against itself it is 1/2 by construction
             row[p_better_column()] = stats.prob_improvement_ci(pairs, **opt.boot) if better else stats.NAN
+            if s != POOLED:
+                row.update(_ablation_additions(cache, s, v, opt))
             rows.append(row)
-    return pd.DataFrame(rows)
+    df = pd.DataFrame(rows)
+    counts = {c: "Int64" for c in ("success_steps_n", "streak_censored") if c in df}
+    return df.astype(counts)
+
+
+def ablation_markdown(abl: pd.DataFrame) -> str:
+    """The ablation as two Markdown tables: the paper's measures with IQM and P(better), then (per
+    scenario) the measures beside them and the paired difference."""
+    if p_better_column() not in abl:
+        return to_markdown(abl)
+    cut = list(abl.columns).index(p_better_column()) + 1
+    first = to_markdown(abl.iloc[:, :cut])
+    rest = abl[abl.scenario != POOLED]
+    second = to_markdown(rest[["scenario", "variant", *abl.columns[cut:]]])
+    return first + "\n\n" + second
+
+
+def _ablation_additions(cache, s: str, v: str, opt: Options) -> dict:
+    """The ablation's columns beside the paper's measures, for one (scenario, variant)."""
+    pt, base, rps = cache[(s, v)], variants.BASELINE, "average_reward_per_step"
+    pair = paired.NAN
+    if v != base and (s, base) in cache:
+        pair = paired.difference(pt[rps], cache[(s, base)][rps], **opt.boot)
+    return {
+        "success_rate": mean_with_count(pt["success"], opt),
+        "success_steps": mean_with_count(pt["success_steps"], opt),
+        "success_steps_n": int(pt["success_steps"].notna().sum()),
+        "episodes_to_streak": mean_with_count(pt["episodes_to_streak"], opt),
+        "streak_censored": int(pt["streak_censored"].sum()),
+        paired_column(): pair.est,
+        f"{paired_column()}_p": pair.p(0.0),
+    }
 
 
 def goal_disc_ratio(t: pd.DataFrame) -> pd.Series:

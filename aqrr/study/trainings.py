@@ -1,0 +1,58 @@
+"""Per-training measures beside `aqrr.study.stats.per_training`'s, for the report only.
+
+`stats.per_training` (which the train stages use too) gives the paper's literal figures: means over all of
+a training's last episodes, whatever their outcome. A training that collides early has short episodes, so
+its literal average steps look efficient; the measures here separate outcome from efficiency:
+
+- ``success_steps``: mean steps of the last episodes that reached the goal (NaN where none did), and
+  ``successes``, how many did (``success`` in `stats.per_training` is their share);
+- ``episodes_to_streak``: the testable analogue of the paper's "average time" (Formula 12, the time until
+  the agent reaches the target): the number of episodes a training takes until it has reached the goal in
+  `STREAK` consecutive episodes, the episode that completes the run counted. A training that never does is
+  *censored* at its episode count (the horizon, 100 in the study), with ``streak_censored`` True, so a mean
+  over trainings is a restricted mean: a lower bound on the uncensored one, and a difference between two
+  variants is pulled towards 0 where many trainings are censored.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from aqrr.study import stats
+
+STREAK = 5
+"""Consecutive successful episodes the time analogue waits for."""
+
+
+def episodes_to_streak(success, streak: int = STREAK) -> tuple[int, bool]:
+    """(episodes until the first run of ``streak`` successes ends, censored): the 1-based position of the
+    episode that completes the first such run, or (number of episodes, True) where there is none."""
+    s = np.asarray(success, dtype=bool)
+    if s.size >= streak:
+        runs = np.convolve(s.astype(int), np.ones(streak, int), mode="valid")
+        hit = np.flatnonzero(runs == streak)
+        if hit.size:
+            return int(hit[0] + streak), False
+    return int(s.size), True
+
+
+def per_training(episodes: pd.DataFrame, last: int = 10, streak: int = STREAK) -> pd.DataFrame:
+    """`stats.per_training`'s columns, unchanged, and after them ``success_steps``, ``successes``,
+    ``episodes_to_streak`` and ``streak_censored`` (see the module's docstring). One row per seed."""
+    base = stats.per_training(episodes, last)
+    ep = episodes.sort_values(["seed", "episode"])
+    tail = ep.groupby("seed", group_keys=False).tail(last)
+    won = tail[tail["success"].astype(bool)]
+    streaks = {
+        seed: episodes_to_streak(g["success"].to_numpy(), streak) for seed, g in ep.groupby("seed", sort=True)
+    }
+    extra = pd.DataFrame(
+        {
+            "success_steps": won.groupby("seed")["steps"].mean(),
+            "successes": tail.groupby("seed")["success"].sum().astype(int),
+            "episodes_to_streak": pd.Series({k: v[0] for k, v in streaks.items()}, dtype=float),
+            "streak_censored": pd.Series({k: v[1] for k, v in streaks.items()}, dtype=bool),
+        }
+    )
+    return base.join(extra.reindex(base.index))
