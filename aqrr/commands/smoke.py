@@ -97,6 +97,7 @@ def check(work: Path) -> list[str]:
         "reports/figures/paths_random.png",
         "reports/figures/optimality_ratio.png",
         "reports/notebooks/report.html",
+        "reports/recordings/greedy_paths.rrd",
         "dvc.lock",
     ):
         if not (work / rel).is_file():

@@ -1,32 +1,94 @@
-"""One rerun recording (.rrd) per (scenario, variant): open it with ``rerun <file>.rrd``.
+"""Rerun recordings (.rrd): one per (scenario, variant) train stage, and the report's greedy paths of every
+variant. Open one with ``rerun <file>.rrd``; each carries a blueprint, so the viewer opens on a set layout.
 
-Entity layout (each root gets its own 2D view in the viewer):
+Entity layout of a train stage's recording (``write_recording``):
 
+    about                                            markdown: what the recording holds, colours, timelines
+    train                                            static y-up transform (see Y_UP)
     train/map/{obstacles,start,goal}                 static; a one-map scenario (else under each episode)
     train/seed_000/episode_024/robot                 one point per step, timelines global_step/episode/step
     train/seed_000/episode_024/path                  the finished path, logged once when the episode ends
+    eval                                             static y-up transform
     eval/map_fixed/map/...                           static map of each greedy-evaluation map (map_<seed>
     eval/map_fixed/seed_000                          on maps drawn by seed); static final greedy paths
-    curves/return/{mean,seed_000,...}, curves/epsilon scalars on the episode timeline
+    curves/return/mean                               mean return over seeds, on the episode timeline
+    curves/return/seeds/seed_000                     each seed's return (hidden by the blueprint)
+    curves/epsilon                                   the exploration rate per episode
 
-Each traced episode has its own entity path, so a dataframe view indexed by ``step`` never collapses two
-episodes onto one row. The point per step plus one strip per episode keeps the file linear in the number
-of steps (a strip that grows every step would make it quadratic).
+Greedy paths are drawn in the variant's colour (``variants.color``, as in the report's figures), training
+trajectories in a lighter tint of it. Each traced episode has its own entity path, so a dataframe view
+indexed by ``step`` never collapses two episodes onto one row. The point per step plus one strip per
+episode keeps the file linear in the number of steps (a strip that grows every step would make it quadratic).
+
+The greedy-paths recording (``write_greedy_paths``) holds, per scenario, ``<scenario>/map/...`` and
+``<scenario>/<variant>`` for a one-map scenario, ``<scenario>/map_<seed>/{map/...,<variant>}`` for the first
+held-out maps of one that draws maps; a variant's entity holds one strip per seed, in seed order, labelled
+with the seed (shown on hover). One entity per seed would cost a chunk each: four times the file's size.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import rerun as rr
+import rerun.blueprint as rrb
+from matplotlib.colors import to_hex, to_rgb
+
+from aqrr.learning import variants
+from aqrr.world.geometry import WORLD_SIZE
+from aqrr.world.scenarios import SCENARIOS
+from aqrr.world.scenarios import scenario as get_scenario
 
 FIXED = -1  # map_seed of a one-map scenario's map in evaluation tables
 OBSTACLE_COLOR = [120, 120, 120]
 START_COLOR = [230, 190, 40]  # the paper draws the start yellow and the goal red
 GOAL_COLOR = [220, 40, 40]
+MAP_BACKGROUND = [255, 255, 255]  # white, as the report's figures
+EPSILON_COLOR = [150, 150, 150]
+SEED_COLOR = [150, 150, 150]
+FALLBACK_COLOR = "0.3"  # a variant the registry does not know
+GREEDY_WIDTH = 0.06  # line radii in metres
+TRAIN_WIDTH = 0.05
+TIMELINES = ("episode", "step", "global_step")
+
+# 2D views draw +y downward; the report's figures draw it upward. Mirroring y about the world's middle on
+# each spatial root keeps the logged coordinates the world's own (what a hover or a read-back shows) and
+# puts the view's y in [0, WORLD_SIZE] like the world's, so the views' bounds are the world's square.
+Y_UP = rr.Transform3D(translation=[0.0, WORLD_SIZE, 0.0], scale=[1.0, -1.0, 1.0])
+BOUNDS = rrb.VisualBounds2D(x_range=[-0.5, WORLD_SIZE + 0.5], y_range=[-0.5, WORLD_SIZE + 0.5])
+_COLOUR_NAMES = {  # matplotlib's default cycle, named for the text panels
+    "#1f77b4": "blue", "#ff7f0e": "orange", "#2ca02c": "green", "#d62728": "red", "#9467bd": "purple",
+    "#8c564b": "brown", "#e377c2": "pink", "#7f7f7f": "grey", "#bcbd22": "olive", "#17becf": "cyan",
+}  # fmt: skip
+
+
+def variant_rgb(name: str) -> list[int]:
+    """The variant's colour of the report's figures as 0-255 RGB."""
+    return [round(255 * c) for c in to_rgb(variants.color(name) or FALLBACK_COLOR)]
+
+
+def _tint(rgb: list[int], amount: float = 0.55) -> list[int]:
+    return [round(c + (255 - c) * amount) for c in rgb]
+
+
+def _colour_name(name: str) -> str:
+    hexa = to_hex(variants.color(name) or FALLBACK_COLOR)
+    return f"{_COLOUR_NAMES.get(hexa, 'colour')} {hexa}"
+
+
+def _new_stream(path: Path, app: str, blueprint: rrb.Blueprint) -> rr.RecordingStream:
+    # One application id per layout: the viewer keeps a blueprint per application id, so recordings that
+    # shared one would open on whichever layout the viewer saw first.
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream(app, recording_id=app)
+    # Without these every logged row gets log_tick and log_time timelines too, which mean nothing here.
+    rec.set_log_tick_enabled(False)
+    rec.set_log_time_enabled(False)
+    rec.save(path, default_blueprint=blueprint)
+    return rec
 
 
 def _log_map(rec: rr.RecordingStream, root: str, obstacles, start, goal) -> None:
@@ -40,13 +102,14 @@ def _log_map(rec: rr.RecordingStream, root: str, obstacles, start, goal) -> None
     rec.log(f"{root}/goal", rr.Points2D([goal], radii=0.4, colors=GOAL_COLOR), static=True)
 
 
-def _log_trace(rec: rr.RecordingStream, trace: dict, with_map: bool) -> str:
+def _log_trace(rec: rr.RecordingStream, trace: dict, with_map: bool, rgb: list[int]) -> str:
     group = f"train/seed_{trace['seed']:03d}/episode_{trace['episode']:03d}"
     if with_map:
         _log_map(rec, f"{group}/map", trace["obstacles"], trace["start"], trace["goal"])
     pos = np.asarray(trace["positions"], dtype=float).reshape(-1, 2)
     steps = np.arange(len(pos))
     g0 = int(trace["global_step_start"])
+    rec.log(f"{group}/robot", rr.Points2D.from_fields(radii=0.3, colors=rgb), static=True)
     rec.send_columns(
         f"{group}/robot",
         indexes=[
@@ -59,24 +122,109 @@ def _log_trace(rec: rr.RecordingStream, trace: dict, with_map: bool) -> str:
     rec.set_time("global_step", sequence=g0 + len(pos) - 1)
     rec.set_time("episode", sequence=int(trace["episode"]))
     rec.set_time("step", sequence=len(pos) - 1)
-    rec.log(f"{group}/path", rr.LineStrips2D([pos]))
+    rec.log(f"{group}/path", rr.LineStrips2D([pos], colors=_tint(rgb), radii=TRAIN_WIDTH))
     rec.reset_time()
     return group
 
 
-def _log_curves(rec: rr.RecordingStream, episodes: pd.DataFrame) -> None:
+def _log_curves(rec: rr.RecordingStream, episodes: pd.DataFrame, variant: str) -> None:
+    if episodes.empty:
+        return
     # Return per seed and its mean over seeds; epsilon follows one schedule shared by every seed.
     ret = episodes.pivot(index="episode", columns="seed", values="return").sort_index()
     series = {"curves/return/mean": ret.mean(axis=1)}
-    series.update({f"curves/return/seed_{int(s):03d}": ret[s] for s in ret.columns})
+    series.update({f"curves/return/seeds/seed_{int(s):03d}": ret[s] for s in ret.columns})
     series["curves/epsilon"] = episodes.groupby("episode")["epsilon"].mean()
+    style = {
+        "curves/return/mean": rr.SeriesLines(
+            colors=variant_rgb(variant), widths=2.5, names="mean over seeds"
+        ),
+        "curves/epsilon": rr.SeriesLines(colors=EPSILON_COLOR, widths=2.0, names="ε"),
+    }
     for entity, values in series.items():
+        seed_style = rr.SeriesLines(colors=SEED_COLOR, widths=0.8, names=entity.rsplit("/", 1)[-1])
+        rec.log(entity, style.get(entity, seed_style), static=True)
         values = values.dropna()
         rec.send_columns(
             entity,
             indexes=[rr.TimeColumn("episode", sequence=values.index.to_numpy())],
             columns=rr.Scalars.columns(scalars=values.to_numpy(dtype=float)),
         )
+
+
+def _map_view(contents: str | list[str], name: str) -> rrb.Spatial2DView:
+    # The origin stays at "/" so that the y-up transform of the spatial root applies (a view draws in its
+    # origin's own frame, which that root's transform would otherwise define).
+    return rrb.Spatial2DView(
+        origin="/", contents=contents, name=name, background=MAP_BACKGROUND, visual_bounds=BOUNDS
+    )
+
+
+def _eval_root(scenario: str, map_seed: int) -> str:
+    return f"eval/map_{scenario}" if map_seed == FIXED else f"eval/map_{map_seed}"
+
+
+def _map_title(scenario: str, map_seed: int) -> str:
+    return f"{scenario} map" if map_seed == FIXED else f"held-out map {map_seed}"
+
+
+def _train_blueprint(scenario: str, map_seeds: list[int], traces: Sequence[dict]) -> rrb.Blueprint:
+    """Maps large and first (greedy paths on the first map in front), then the text, return and ε."""
+    tabs = [
+        _map_view(f"/{_eval_root(scenario, m)}/**", f"greedy paths · {_map_title(scenario, m)}")
+        for m in map_seeds
+    ]
+    if traces and not get_scenario(scenario).draws_map_seeds:
+        tabs.append(_map_view("/train/**", "training trajectories"))
+    elif traces:  # every traced episode ran on its own map
+        episodes = [
+            _map_view(
+                f"/train/seed_{t['seed']:03d}/episode_{t['episode']:03d}/**",
+                f"seed {t['seed']}, ep. {t['episode']}",
+            )
+            for t in traces
+        ]
+        tabs.append(rrb.Grid(*episodes, name="training trajectories"))
+    side = rrb.Vertical(
+        rrb.TextDocumentView(origin="/about", name="about this recording"),
+        rrb.TimeSeriesView(
+            origin="/curves/return",
+            name="return per episode",
+            overrides={"/curves/return/seeds": rrb.EntityBehavior(visible=False)},
+        ),
+        rrb.TimeSeriesView(origin="/curves/epsilon", name="ε (exploration rate)"),
+        row_shares=[2, 3, 2],
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Tabs(*tabs, active_tab=0), side, column_shares=[3, 2]),
+        rrb.TimePanel(timeline="episode", state="collapsed"),
+        collapse_panels=True,
+    )
+
+
+def _train_text(scenario: str, variant: str, traces, episodes: pd.DataFrame, eval_table, map_seeds) -> str:
+    sc = get_scenario(scenario)
+    seeds = int(episodes["seed"].nunique()) if not episodes.empty else int(eval_table["seed"].nunique())
+    n_ep = int(episodes["episode"].nunique()) if not episodes.empty else 0
+    traced_seeds = ", ".join(str(s) for s in sorted({int(t["seed"]) for t in traces})) or "none"
+    traced_eps = ", ".join(str(e) for e in sorted({int(t["episode"]) for t in traces})) or "none"
+    maps = "its one map" if map_seeds == [FIXED] else f"the first {len(map_seeds)} held-out maps"
+    return f"""# {variants.label(variant)} on {sc.title}
+
+{seeds} trainings (seeds) × {n_ep} episodes. The maps are drawn y-up, as in the report's figures: x right,
+y up, metres; start yellow, goal red, obstacles grey.
+
+- **Greedy paths** (`eval/`, {_colour_name(variant)}, the variant's colour in the report): every seed's final
+  network acting greedily on {maps}, one tab per map.
+- **Training trajectories** (`train/`, a lighter tint of that colour; last tab): seeds {traced_seeds} at
+  episodes {traced_eps}, the robot one point per step.
+- **Return per episode**: the mean over seeds. Each seed's series is under `curves/return/seeds`, hidden:
+  show it with its eye icon in the blueprint panel (top left).
+- **ε**: the exploration rate of each episode.
+
+Timelines: `episode` (the curves; a traced episode appears at its number), `step` (the step within an
+episode: plays a traced episode), `global_step` (steps since the training began).
+"""
 
 
 def write_recording(
@@ -103,38 +251,156 @@ def write_recording(
     if get_map is None:
         from aqrr.world.scenarios import make_map as get_map
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream("aqrr", recording_id=f"aqrr-{scenario}-{variant}")
-    rec.save(path)
-    from aqrr.world.scenarios import scenario as get_scenario
+    map_seeds = list(dict.fromkeys(int(m) for m in eval_table["map_seed"]))[:eval_maps_logged]
+    blueprint = _train_blueprint(scenario, map_seeds, traces)
+    rec = _new_stream(path, f"aqrr-{scenario}-{variant}", blueprint)
+    rgb = variant_rgb(variant)
+    text = _train_text(scenario, variant, traces, episodes, eval_table, map_seeds)
+    rec.log("about", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
+    rec.log("train", Y_UP, static=True)
+    rec.log("eval", Y_UP, static=True)
 
     fixed = not get_scenario(scenario).draws_map_seeds  # one map for every episode: logged once
-
     if fixed and traces:
         t = traces[0]
         _log_map(rec, "train/map", t["obstacles"], t["start"], t["goal"])
     for trace in traces:
-        _log_trace(rec, trace, with_map=not fixed)
+        _log_trace(rec, trace, with_map=not fixed, rgb=rgb)
 
-    map_seeds = list(dict.fromkeys(int(m) for m in eval_table["map_seed"]))
-    if eval_maps_logged is not None:
-        map_seeds = map_seeds[:eval_maps_logged]
     for map_seed in map_seeds:
-        root = f"eval/map_{scenario}" if map_seed == FIXED else f"eval/map_{map_seed}"
+        root = _eval_root(scenario, map_seed)
         m = get_map(scenario, None if map_seed == FIXED else map_seed)
         _log_map(rec, f"{root}/map", m.obstacles, m.start, m.goal)
-        rows = np.flatnonzero(eval_table["map_seed"].to_numpy() == map_seed)
-        for i in rows:
+        for i in np.flatnonzero(eval_table["map_seed"].to_numpy() == map_seed):
             seed = int(eval_table["seed"].iloc[i])
+            strip = np.asarray(eval_paths[i], dtype=np.float32)
             rec.log(
                 f"{root}/seed_{seed:03d}",
-                rr.LineStrips2D([np.asarray(eval_paths[i], dtype=float)]),
+                rr.LineStrips2D([strip], colors=rgb, radii=GREEDY_WIDTH),
                 static=True,
             )
 
-    _log_curves(rec, episodes)
+    _log_curves(rec, episodes, variant)
     rec.flush()
     rec.disconnect()  # finalises the file (writes its footer)
+    return path
+
+
+# --- the report's recording: every variant's final greedy paths -----------------------------------------
+
+
+def _eval_of(run) -> tuple[pd.DataFrame, Sequence[np.ndarray]]:
+    """(eval_table, eval_paths) of a pair or of a run as the report loads it (``.eval``, ``.eval_paths``)."""
+    return tuple(run) if isinstance(run, tuple | list) else (run.eval, run.eval_paths)
+
+
+def _greedy_maps(runs: Mapping, maps_per_scenario: int) -> dict[str, list[int]]:
+    """Per scenario in registry order, the map seeds to draw: its one map, or its first held-out maps."""
+    out: dict[str, list[int]] = {}
+    for scenario in [s for s in SCENARIOS if any(k[0] == s for k in runs)]:
+        seen = [_eval_of(r)[0]["map_seed"] for (s, _), r in runs.items() if s == scenario]
+        seeds = list(dict.fromkeys(int(m) for col in seen for m in col))
+        out[scenario] = [FIXED] if FIXED in seeds else sorted(seeds)[:maps_per_scenario]
+    return out
+
+
+def _greedy_root(scenario: str, map_seed: int) -> str:
+    return scenario if map_seed == FIXED else f"{scenario}/map_{map_seed}"
+
+
+def _greedy_blueprint(maps: dict[str, list[int]]) -> rrb.Blueprint:
+    """One tab per scenario, the one-map scenarios first (the fixed map opens), then the text."""
+    tabs = []
+    for scenario, seeds in sorted(maps.items(), key=lambda kv: kv[1] != [FIXED]):
+        views = [_map_view(f"/{_greedy_root(scenario, m)}/**", _map_title(scenario, m)) for m in seeds]
+        tabs.append(views[0] if len(views) == 1 else rrb.Grid(*views, name=f"{scenario}: held-out maps"))
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Tabs(*tabs, active_tab=0),
+            rrb.TextDocumentView(origin="/about", name="about this recording"),
+            column_shares=[3, 1],
+        ),
+        rrb.TimePanel(state="hidden"),  # static paths only: no timeline to show
+        collapse_panels=True,
+    )
+
+
+def _greedy_text(runs: Mapping, maps: dict[str, list[int]]) -> str:
+    shown = [v for v in variants.VARIANTS if any(k[1] == v for k in runs)]
+    shown += sorted({k[1] for k in runs} - set(shown))
+    lines = [f"- **{variants.label(v)}** (`{v}`): {_colour_name(v)}" for v in shown]
+    where = [
+        f"- `{s}/`: {get_scenario(s).title}, "
+        + ("its one map" if seeds == [FIXED] else f"the first {len(seeds)} held-out maps (one per view)")
+        for s, seeds in maps.items()
+    ]
+    return "\n".join(
+        [
+            "# Final greedy paths of every variant",
+            "",
+            "Every seed's final network acting greedily (no exploration), one line per seed, drawn y-up",
+            "as in the report's figures (start yellow, goal red, obstacles grey). Each variant has its own",
+            "entity (`<map>/<variant>`, one line per seed; hover a line for its seed): hide or show a",
+            "variant with its eye icon in the blueprint panel (top left).",
+            "",
+            *where,
+            "",
+            "Colours, as in the report's figures:",
+            "",
+            *lines,
+        ]
+    )
+
+
+def write_greedy_paths(
+    path: str | Path,
+    runs: Mapping[tuple[str, str], object],
+    *,
+    maps_per_scenario: int = 6,
+    get_map: Callable | None = None,
+) -> Path:
+    """Write every variant's final greedy paths, all seeds, on each scenario's maps; return the path.
+
+    ``runs`` maps (scenario, variant) to ``(eval_table, eval_paths)`` (rows aligned) or to a run with
+    ``.eval`` and ``.eval_paths`` (``aqrr.study.report.load_study``). A one-map scenario is drawn on its map,
+    one that draws maps on its first ``maps_per_scenario`` held-out maps. Paths are float32 and static, so
+    the study's 7 variants x 100 seeds x 7 maps stay a few MB, small enough for git.
+    """
+    if get_map is None:
+        from aqrr.world.scenarios import make_map as get_map
+    path = Path(path)
+    maps = _greedy_maps(runs, maps_per_scenario)
+    rec = _new_stream(path, "aqrr-greedy-paths", _greedy_blueprint(maps))
+    rec.log("about", rr.TextDocument(_greedy_text(runs, maps), media_type=rr.MediaType.MARKDOWN), static=True)
+    for scenario, seeds in maps.items():
+        rec.log(scenario, Y_UP, static=True)
+        for map_seed in seeds:
+            root = _greedy_root(scenario, map_seed)
+            m = get_map(scenario, None if map_seed == FIXED else map_seed)
+            _log_map(rec, f"{root}/map", m.obstacles, m.start, m.goal)
+        for (s, variant), run in runs.items():
+            if s != scenario:
+                continue
+            table, paths = _eval_of(run)
+            if len(table) != len(paths):
+                raise ValueError(f"{s}/{variant}: {len(table)} eval rows but {len(paths)} paths")
+            on_map, seed_of = table["map_seed"].to_numpy(), table["seed"].to_numpy()
+            for map_seed in seeds:
+                rows = sorted(np.flatnonzero(on_map == map_seed), key=lambda i: seed_of[i])
+                strips = [np.asarray(paths[i], dtype=np.float32) for i in rows]
+                rec.log(
+                    f"{_greedy_root(scenario, map_seed)}/{variant}",
+                    rr.LineStrips2D(
+                        strips,
+                        colors=variant_rgb(variant),
+                        radii=GREEDY_WIDTH,
+                        labels=[f"{variants.label(variant)}, seed {seed_of[i]}" for i in rows],
+                        show_labels=False,
+                    ),
+                    static=True,
+                )
+    rec.flush()
+    rec.disconnect()
     return path
 
 
@@ -142,12 +408,31 @@ def write_recording(
 
 
 def read_chunks(path: str | Path) -> dict[str, list]:
-    """Every chunk of a recording as {entity_path: [pyarrow.RecordBatch, ...]}."""
+    """Every chunk of a recording's data as {entity_path: [pyarrow.RecordBatch, ...]}."""
     from rerun.chunk import RrdReader
 
     out: dict[str, list] = {}
     for ch in RrdReader(str(path)).stream().collect().stream():
         out.setdefault(ch.entity_path, []).append(ch.to_record_batch())
+    return out
+
+
+def read_blueprint(path: str | Path) -> dict[str, dict[str, list]]:
+    """The blueprint stored in a recording as {entity_path: {component: value}}, e.g.
+    ``/view/<id>`` -> ``{"ViewBlueprint:class_identifier": "2D", "ViewBlueprint:space_origin": "/", ...}``.
+    A value is the component's last row as pyarrow gives it; a one-element list is unwrapped."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    (store,) = reader.blueprints()
+    out: dict[str, dict[str, list]] = {}
+    for ch in reader.stream(store=store).collect().stream():
+        batch = ch.to_record_batch()
+        fields = out.setdefault(ch.entity_path, {})
+        for name in batch.schema.names:
+            if ":" in name:  # components; the rest are row ids and timelines
+                value = batch.column(name).to_pylist()[-1]
+                fields[name] = value[0] if isinstance(value, list) and len(value) == 1 else value
     return out
 
 
@@ -159,6 +444,8 @@ def read_positions(path: str | Path, entity: str, timeline: str = "step") -> np.
         raise KeyError(f"no entity {entity} in {path}")
     rows = []
     for b in batches:
+        if timeline not in b.schema.names:  # the static style (radius, colour)
+            continue
         times = b.column(timeline).to_pylist()
         for t, pts in zip(times, b.column("Points2D:positions").to_pylist(), strict=True):
             rows.extend((t, p) for p in pts)

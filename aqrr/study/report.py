@@ -26,7 +26,7 @@ import pandas as pd
 
 from aqrr.learning import rundir, variants
 from aqrr.learning.rundir import RunDir
-from aqrr.study import claims, difficulty, figures, summary, tables
+from aqrr.study import claims, difficulty, figures, recording, summary, tables
 from aqrr.study.machine import machine_info
 from aqrr.study.paired import ALPHA
 from aqrr.study.tables import Options
@@ -36,6 +36,7 @@ from aqrr.world.scenarios import SCENARIOS, study_scenarios
 __all__ = ["Options", "Run", "load_run", "load_study", "render_notebooks", "render_readme", "write_report"]
 
 README_TEMPLATE = "data/report_readme.md.j2"
+GREEDY_RECORDING = "recordings/greedy_paths.rrd"
 # The paper's figure of greedy paths for each of its tables (Figs. 7 and 10).
 PAPER_PATHS_FIGURE = {2: 7, 3: 10}
 
@@ -201,6 +202,14 @@ def write_report(
     cl = claims.claims(study, opt, ev, imp)
     md["claims"] = w.table("claims", cl, tables.to_markdown(cl, digits=4))  # p-values need the 4th digit
     figs = _figures(study, opt, w)
+    evaluated = {key: run for key, run in study.items() if run.eval is not None}
+    greedy = (
+        recording.write_greedy_paths(
+            out / GREEDY_RECORDING, evaluated, maps_per_scenario=opt.random_maps_shown
+        )
+        if evaluated
+        else None
+    )
 
     notebooks = sorted(runs_dir.glob("*/*.ipynb"))
     html = render_notebooks(notebooks, out / "notebooks") if render else []
@@ -215,6 +224,11 @@ def write_report(
         "holm": summary.holm_note(cl),
     }
     values = _readme_values(study, opt, md=md, figs=figs, cl=cl, tm=tm, html=html, paper=paper, gist=gist)
+    values |= {
+        "greedy_recording": greedy is not None,
+        "greedy_maps": opt.random_maps_shown,
+        "greedy_mb": greedy.stat().st_size / 1e6 if greedy is not None else 0.0,
+    }
     path = out / "README.md"
     path.write_text(render_readme(values))
     return path
