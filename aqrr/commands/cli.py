@@ -1,4 +1,4 @@
-"""`aqrr train | evaluate | bench | cartpole`: the command line over the Python API."""
+"""`aqrr train | evaluate | sweep | bench | cartpole`: the command line over the Python API."""
 
 from __future__ import annotations
 
@@ -53,6 +53,8 @@ def _parse_overrides(cfg, pairs):
                 out[key] = value.lower() in ("true", "1")
             elif kind == "int":
                 out[key] = int(value)
+            elif kind == "int | None":
+                out[key] = None if value.lower() == "none" else int(value)
             elif kind == "float":
                 out[key] = float(value)
             elif kind.startswith("tuple"):
@@ -60,7 +62,9 @@ def _parse_overrides(cfg, pairs):
             else:
                 out[key] = value
         except ValueError:
-            shown = "comma-separated ints" if kind.startswith("tuple") else kind
+            shown = {"int | None": "an int or none"}.get(
+                kind, "comma-separated ints" if kind.startswith("tuple") else kind
+            )
             raise ConfigError(f"{key}: cannot read {value!r} as {shown}") from None
     return cfg.replace(**out)
 
@@ -69,7 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="aqrr",
         description="AQRR-DDQN reproduction: train the DDQN family as a batch of seeds, evaluate greedily, "
-        "benchmark, show ddqn solving CartPole-v1. Variants: " + ", ".join(PRESETS) + ".",
+        "run grids of trainings on Ray, benchmark, show ddqn solving CartPole-v1. Variants: "
+        + ", ".join(PRESETS)
+        + ".",
     )
     parser.add_argument(
         "--threads",
@@ -162,6 +168,51 @@ def _add_evaluate(sub) -> None:
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.add_argument("--out", type=Path, default=None, help="write the table here (.csv or .parquet)")
     p.set_defaults(handler=_evaluate)
+
+
+def _add_sweep(sub) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="a SPEC's grid of trainings as Ray tasks, on this machine or a cluster",
+        description="Run every cell of SPEC (a YAML file: docs/sweep.md) as one Ray task: `aqrr train` of "
+        "all its seeds at once plus `aqrr evaluate`, written to DIR/<name>/ with the files those write (the "
+        "checkpoints removed once done), then DIR/<name>/sweep.json, the marker of a finished cell. The SPEC "
+        "is checked whole before anything starts. A rerun keeps finished cells whose config hash is "
+        "unchanged, finishes interrupted ones from their checkpoint and retrains changed ones; the results "
+        "are the same whatever the nodes or the order. Without --address or RAY_ADDRESS it starts a local "
+        "Ray with this machine's cores and stops it at the end. On this development machine Ray must run in "
+        "a loopback-only network namespace: unshare -n sh -c 'ip link set lo up; aqrr sweep SPEC --out DIR' "
+        "(on a real cluster no namespace is needed). Exit code 0 when every cell finished, 1 when a cell "
+        "failed, 2 on bad input.",
+    )
+    p.add_argument("spec", type=Path, help="the sweep's YAML file")
+    p.add_argument("--out", required=True, type=Path, help="sweep directory, one subdirectory per cell")
+    p.add_argument(
+        "--address",
+        default=None,
+        help="a running Ray cluster, host:port of its `ray start --head` (default: RAY_ADDRESS, else a "
+        "local Ray)",
+    )
+    p.add_argument(
+        "--cpus-per-cell",
+        type=_positive,
+        default=1,
+        help="CPUs Ray reserves for a cell, and its torch threads (default 1)",
+    )
+    p.add_argument(
+        "--retries",
+        type=int,
+        default=2,
+        help="times a cell is rerun when its worker process or node dies (default 2); a cell that raises "
+        "is not retried",
+    )
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print the cells as expanded, and what a run would do; runs nothing",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=_sweep)
 
 
 def _add_bench(sub) -> None:
@@ -292,6 +343,14 @@ def _evaluate(args) -> None:
     print(json.dumps(summary, indent=2))
 
 
+def _sweep(args) -> int:
+    from aqrr.commands.sweep import sweep_command
+
+    if args.retries < 0:
+        raise ConfigError(f"--retries must be >= 0, got {args.retries}")
+    return sweep_command(args)
+
+
 def _bench(args) -> None:
     from aqrr.commands.bench import run_bench
 
@@ -323,7 +382,7 @@ def _cartpole(args) -> int:
     return 0 if result["solved"] else 1
 
 
-SUBCOMMANDS = (_add_train, _add_evaluate, _add_bench, _add_cartpole)
+SUBCOMMANDS = (_add_train, _add_evaluate, _add_sweep, _add_bench, _add_cartpole)
 """Each adds one subcommand to `aqrr`'s parser, in the order --help lists them, and names the function that
 runs it (`handler`, which returns the exit code, or None for 0)."""
 

@@ -1,0 +1,484 @@
+"""`aqrr sweep SPEC --out DIR`: the cells of a SPEC (aqrr.commands.sweep_spec), each one Ray task, on a local
+Ray or a cluster (docs/sweep.md).
+
+A cell is `aqrr train` of all its seeds at once plus `aqrr evaluate`, written into DIR/<name>/ through
+aqrr.learning.rundir, and then `sweep.json`, its completion marker, holding the cell's hash: written last and
+atomically, so a directory without it, or with another hash, is never taken for a finished cell. A rerun
+keeps finished cells, finishes interrupted ones from their checkpoint and trains changed ones afresh.
+`run_cell` is all of that without Ray; the rest schedules it, shows progress and sums up.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import shutil
+import socket
+import sys
+import tempfile
+import time
+import uuid
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from aqrr.commands.sweep_spec import Cell, load_spec
+from aqrr.errors import ConfigError
+
+if TYPE_CHECKING:
+    from aqrr.learning.rundir import RunDir
+
+MARKER = "sweep.json"
+ERROR_FILE = "sweep-error.txt"
+TOKEN = ".sweep-token"
+"""DIR's file naming this sweep: a task that does not see it runs on a node that does not share DIR."""
+STATUS = {"fresh": "ran", "resume": "resumed", "evaluate": "evaluated"}
+
+
+# --- one cell, with or without Ray -----------------------------------------------------------------------
+
+
+def _rd():
+    """aqrr.learning.rundir, imported where used: it imports torch, which a Ray worker then loads inside its
+    first cell, where the time counts as the cell's (the marker's import_s) rather than as Ray's."""
+    from aqrr.learning import rundir
+
+    return rundir
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def cell_state(cell: Cell, rundir: RunDir) -> str:
+    """What a run must do for `cell` in `rundir`: 'complete' (nothing), 'evaluate' (its training is there),
+    'resume' (from the checkpoint of the same run) or 'fresh'."""
+    marker = _read_json(rundir / MARKER)
+    if (
+        isinstance(marker, dict)
+        and marker.get("hash") == cell.config_hash()
+        and rundir.is_trained()
+        and rundir.has_eval()
+    ):
+        return "complete"
+    if _read_json(rundir / _rd().CONFIG) != cell.run_record():
+        return "fresh"
+    # A fresh cell clears the old files before it trains, and training writes its files only once it has
+    # finished: all of them beside this run's config.json are this run's finished training.
+    if rundir.is_trained():
+        return "evaluate"
+    return "resume" if rundir.has_checkpoint() else "fresh"
+
+
+def clear_outputs(rundir: RunDir) -> None:
+    """Remove every file a cell writes (nothing else), so no file of an older run survives beside new ones."""
+    rd = _rd()
+    for name in (*rd.TRAINING_FILES, rd.EVAL, rd.EVAL_PATHS, rd.STAGE, MARKER, ERROR_FILE):
+        (rundir / name).unlink(missing_ok=True)
+    rundir.clear_checkpoints()
+
+
+def run_cell(cell: Cell, cell_dir: str | Path, threads: int | None = None, extra: dict | None = None) -> dict:
+    """Train and evaluate `cell` into `cell_dir` as `aqrr train` + `aqrr evaluate` would, or finish what an
+    interrupted run left there; the marker last, with `extra` in it. Returns the marker (status 'skipped'
+    when the cell was complete already)."""
+    entered = time.time()
+    import torch  # imports timed as the cell's own: a worker's first cell pays them, as `aqrr train` does
+
+    from aqrr.learning.loop import train
+    from aqrr.study.evaluate import evaluate
+
+    if threads:
+        torch.set_num_threads(threads)
+    imported = time.time()
+    rundir = _rd().RunDir(cell_dir)
+    state = cell_state(cell, rundir)
+    if state == "complete":
+        rundir.clear_checkpoints()  # left by a run killed between its marker and this cleanup
+        return dict(_read_json(rundir / MARKER), status="skipped")
+    (rundir / MARKER).unlink(missing_ok=True)  # while it is reworked the directory must not look complete
+
+    def train_cell(resume: bool) -> None:
+        train(
+            cell.config,
+            list(cell.seeds),
+            scenario=cell.scenario,
+            out=rundir.path,
+            device=cell.device,
+            resume=resume,
+            progress=False,
+            trace_seeds=cell.trace_seeds,
+            trace_episodes=cell.trace_episodes,
+            workers=1,
+        )
+
+    t0 = time.perf_counter()
+    if state == "resume":
+        try:
+            train_cell(resume=True)
+        except ConfigError:  # a checkpoint of another run or format: --resume refuses it, so train afresh
+            state = "fresh"
+    if state == "fresh":
+        clear_outputs(rundir)
+        train_cell(resume=False)
+    t1 = time.perf_counter()
+    ev = evaluate(rundir.path, cell.eval_scenario, cell.map_seeds(), device=cell.device)
+    rundir.write_eval(ev.table, ev.paths)
+    t2 = time.perf_counter()
+    marker = {
+        "hash": cell.config_hash(),
+        "name": cell.name,
+        "status": STATUS[state],
+        "train_s": t1 - t0,
+        "eval_s": t2 - t1,
+        "import_s": imported - entered,
+        "started_at": entered,
+        "finished_at": time.time(),
+        "host": socket.gethostname(),
+        **(extra or {}),
+        "definition": cell.definition(),
+    }
+    _rd().atomic_write(rundir / MARKER, lambda p: p.write_text(json.dumps(marker, indent=2)))
+    rundir.clear_checkpoints()  # only a run cut short needs them, and they dwarf the results
+    return marker
+
+
+# --- Ray -------------------------------------------------------------------------------------------------
+
+
+class _Tracker:
+    """How often each cell's task has started (a retry starts it again): the bar's `running` and the table's
+    `tries`. An actor, since Ray tells a driver when a task ends but not when it starts."""
+
+    def __init__(self):
+        self.counts: dict[str, int] = {}
+
+    def start(self, name: str) -> None:
+        self.counts[name] = self.counts.get(name, 0) + 1
+
+    def get(self) -> dict[str, int]:
+        return self.counts
+
+
+def _cell_task(cell: Cell, cell_dir: str, token: str, threads: int, tracker) -> dict:
+    """A cell as a Ray task, on whichever node Ray picks."""
+    import ray
+
+    tracker.start.remote(cell.name)
+    mark = Path(cell_dir).parent / TOKEN
+    if _read_text(mark) != token:
+        raise ConfigError(
+            f"{mark.parent} is not this sweep's directory on node {socket.gethostname()}: on a cluster, "
+            "--out must be on a filesystem every node shares, at the same path"
+        )
+    return run_cell(
+        cell, cell_dir, threads=threads, extra={"node": ray.get_runtime_context().get_node_id()[:8]}
+    )
+
+
+def _read_text(path: Path) -> str | None:
+    try:
+        return path.read_text()
+    except OSError:
+        return None
+
+
+@contextmanager
+def ray_session(address: str | None):
+    """Connected to the cluster at `address`, or to a local Ray of this machine's cores started here (in a
+    fresh temporary directory, so a crashed earlier start cannot be mistaken for a cluster) and shut down at
+    the end."""
+    import ray
+
+    if address:
+        try:
+            ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
+        except Exception as err:  # Ray's reasons are several lines long
+            raise ConfigError(f"cannot connect to the Ray cluster at {address}: {_first_line(err)}") from None
+        try:
+            yield ray
+        finally:
+            ray.shutdown()
+        return
+    tmp = tempfile.mkdtemp(prefix="aqrr-ray-")
+    saved = {k: os.environ.get(k) for k in ("RAY_TMPDIR", "RAY_USAGE_STATS_ENABLED")}
+    os.environ["RAY_TMPDIR"] = tmp  # where ray.init also looks for a running instance to join
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        try:
+            ray.init(
+                num_cpus=os.cpu_count() or 1,
+                include_dashboard=False,
+                _temp_dir=tmp,
+                log_to_driver=False,
+                logging_level=logging.ERROR,
+            )
+        except Exception as err:
+            raise ConfigError(f"could not start a local Ray: {_first_line(err)}") from None
+        yield ray
+    finally:
+        ray.shutdown()
+        for k, v in saved.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def check_resources(ray, cells: list[Cell], cpus_per_cell: int) -> None:
+    """Refuse what no node can run: Ray would keep such a task pending for ever."""
+    nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+    most = max((n.get("CPU", 0) for n in nodes), default=0)
+    if most < cpus_per_cell:
+        raise ConfigError(
+            f"--cpus-per-cell {cpus_per_cell}: no node of the Ray cluster has that many CPUs "
+            f"(the most is {most:g})"
+        )
+    gpu_cells = [c.name for c in cells if c.needs_gpu()]
+    if gpu_cells and not any(n.get("GPU", 0) >= 1 for n in nodes):
+        raise ConfigError(f"cell(s) {', '.join(gpu_cells)} ask for device cuda, but no node has a GPU")
+
+
+def _first_line(err: BaseException) -> str:
+    lines = str(err).strip().splitlines()
+    return lines[0] if lines else type(err).__name__
+
+
+def failure_line(err: BaseException, retries: int) -> str:
+    """One line for a failed cell: the cell's own exception, or what happened to its worker."""
+    from ray import exceptions as rex
+
+    if isinstance(err, rex.RayTaskError):
+        cause = err.cause
+        return f"{type(cause).__name__}: {_first_line(cause)}"
+    if isinstance(err, rex.WorkerCrashedError):
+        return f"its worker process died {retries + 1} time(s) (killed, or out of memory)"
+    return f"{type(err).__name__}: {_first_line(err)}"
+
+
+@dataclass
+class SweepResult:
+    code: int
+    """0: every cell finished; 1: some failed; 130: interrupted."""
+    records: dict[str, dict] = field(default_factory=dict)
+    wall_s: float = 0.0
+    times: dict[str, float] = field(default_factory=dict)
+    """Wall-clock moments (time.time(), comparable with the markers' started_at): start, connected,
+    submitted, collected (the last result in), end (Ray shut down or disconnected)."""
+
+
+def dispatch(ray, cells: list[Cell], out: Path, cpus: int, retries: int, quiet: bool, res: SweepResult):
+    """Run `cells` as Ray tasks, filling res.records as they end, with a progress bar over cells."""
+    from tqdm import tqdm
+
+    token = uuid.uuid4().hex
+    _rd().atomic_write(out / TOKEN, lambda p: p.write_text(token))
+    tracker = ray.remote(num_cpus=0)(_Tracker).remote()
+    task = ray.remote(_cell_task)
+    refs = {}
+    for cell in cells:
+        options = dict(
+            num_cpus=cpus,
+            num_gpus=1 if cell.needs_gpu() else 0,
+            name=f"aqrr-cell:{cell.name}",
+            max_retries=retries,
+            retry_exceptions=False,
+        )
+        refs[task.options(**options).remote(cell, str(out / cell.name), token, cpus, tracker)] = cell
+    res.times["submitted"] = time.time()
+    skipped = len(res.records)
+    bar = tqdm(
+        total=skipped + len(cells),
+        initial=skipped,
+        desc="sweep",
+        unit="cell",
+        disable=quiet,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+    poll = _Poll(ray, tracker)
+    try:
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1, timeout=1.0)
+            for ref in ready:
+                cell = refs.pop(ref)
+                try:
+                    res.records[cell.name] = ray.get(ref)
+                except Exception as err:  # the cell's own error or its worker's death: reported, not raised
+                    res.records[cell.name] = _failed(cell, out, err, retries)
+                    line = f"aqrr sweep: cell {cell.name} failed: {res.records[cell.name]['error']}"
+                    bar.write(line, file=sys.stderr)
+                bar.update(1)
+            started = poll()
+            failed = sum(r["status"] == "failed" for r in res.records.values())
+            running = sum(c.name in started for c in refs.values())
+            bar.set_postfix(done=len(res.records) - failed, running=running, failed=failed)
+        res.times["collected"] = time.time()
+        for name, count in poll(wait=10).items():
+            res.records.get(name, {})["tries"] = count
+    finally:
+        bar.close()
+        (out / TOKEN).unlink(missing_ok=True)
+
+
+class _Poll:
+    """The tracker's counts without blocking the loop: one request in flight, its answer taken when ready.
+    Progress is best effort: a lost tracker must not fail the sweep."""
+
+    def __init__(self, ray, tracker):
+        self.ray, self.tracker = ray, tracker
+        self.counts: dict[str, int] = {}
+        self.pending = tracker.get.remote()
+
+    def __call__(self, wait: float = 0) -> dict[str, int]:
+        try:
+            if self.ray.wait([self.pending], timeout=wait)[0]:
+                self.counts = self.ray.get(self.pending)
+                self.pending = self.tracker.get.remote()
+        except Exception:
+            pass
+        return self.counts
+
+
+def _failed(cell: Cell, out: Path, err: BaseException, retries: int) -> dict:
+    """The record of a failed cell; its traceback goes to DIR/<name>/sweep-error.txt."""
+    line = failure_line(err, retries)
+    trace = re.sub(r"\x1b\[[0-9;]*m", "", getattr(err, "traceback_str", None) or str(err))  # Ray's colours
+    cell_dir = out / cell.name
+    cell_dir.mkdir(parents=True, exist_ok=True)
+    _rd().atomic_write(cell_dir / ERROR_FILE, lambda p: p.write_text(f"{line}\n\n{trace.strip()}\n"))
+    return {"name": cell.name, "status": "failed", "error": line}
+
+
+def run_sweep(cells: list[Cell], out, address=None, cpus_per_cell=1, retries=2, quiet=False) -> SweepResult:
+    """Every cell of `cells` that is not complete in `out`, as Ray tasks; complete ones are kept as they are.
+    Ray is started (or connected to) only when there is something to run."""
+    t0 = time.perf_counter()
+    out = Path(out).resolve()
+    res = SweepResult(0, times={"start": time.time()})
+    todo = []
+    for cell in cells:
+        rundir = _rd().RunDir(out / cell.name)
+        if cell_state(cell, rundir) == "complete":
+            rundir.clear_checkpoints()
+            res.records[cell.name] = dict(_read_json(rundir / MARKER), status="skipped")
+        else:
+            todo.append(cell)
+    try:
+        if todo:
+            with ray_session(address) as ray:
+                res.times["connected"] = time.time()
+                check_resources(ray, todo, cpus_per_cell)
+                out.mkdir(parents=True, exist_ok=True)
+                dispatch(ray, todo, out, cpus_per_cell, retries, quiet, res)
+    except KeyboardInterrupt:  # Ray is shut down by now; the cells' checkpoints are kept
+        res.code = 130
+    res.records = {c.name: res.records.get(c.name, {"status": "interrupted"}) for c in cells}
+    if res.code == 0 and any(r["status"] == "failed" for r in res.records.values()):
+        res.code = 1
+    res.wall_s = time.perf_counter() - t0
+    res.times["end"] = time.time()
+    return res
+
+
+# --- the command -----------------------------------------------------------------------------------------
+
+
+def _seeds_text(seeds) -> str:
+    seeds = list(seeds)
+    if seeds == list(range(len(seeds))):
+        return str(len(seeds))
+    return ",".join(map(str, seeds)) if len(seeds) <= 4 else f"{len(seeds)} listed"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True))]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows]
+    return "\n".join(lines)
+
+
+def plan_table(cells: list[Cell], out: Path) -> str:
+    """What --dry-run prints: every cell as expanded, its hash, and what a run would do with it in `out`."""
+    would = {"complete": "keep", "evaluate": "evaluate", "resume": "resume", "fresh": "run"}
+    rows = []
+    for c in cells:
+        evaluation = f"{c.eval_scenario} x{c.eval_maps}" if c.eval_maps else c.eval_scenario
+        overrides = ",".join(f"{k}={v}" for k, v in c.overrides.items()) or "-"
+        state = would[cell_state(c, _rd().RunDir(out / c.name))]
+        rows.append(
+            [
+                c.name,
+                c.variant,
+                c.scenario,
+                _seeds_text(c.seeds),
+                str(c.config.episodes),
+                overrides,
+                evaluation,
+                c.device,
+                c.config_hash()[:12],
+                state,
+            ]
+        )
+    header = ["cell", "variant", "scenario", "seeds", "episodes", "set", "eval", "device", "hash", "would"]
+    return _table(header, rows)
+
+
+def summary_table(cells: list[Cell], res: SweepResult) -> str:
+    def secs(r: dict, key: str) -> str:
+        return f"{r[key]:.1f}" if isinstance(r.get(key), (int, float)) else "-"
+
+    rows = []
+    for c in cells:
+        r = res.records[c.name]
+        rows.append(
+            [
+                c.name,
+                r["status"],
+                str(r.get("tries", "-")),
+                _seeds_text(c.seeds),
+                str(c.config.episodes),
+                r.get("node", "-"),
+                secs(r, "train_s"),
+                secs(r, "eval_s"),
+                r.get("error", ""),
+            ]
+        )
+    header = ["cell", "status", "tries", "seeds", "episodes", "node", "train s", "eval s", "error"]
+    counts: dict[str, int] = {}
+    for r in res.records.values():
+        counts[r["status"]] = counts.get(r["status"], 0) + 1
+    tally = ", ".join(f"{n} {s}" for s, n in counts.items())
+    return f"{_table(header, rows)}\n{len(cells)} cells ({tally}) in {res.wall_s:.1f} s"
+
+
+def sweep_command(args) -> int:
+    """`aqrr sweep`: check the SPEC and --out whole, then run (or, with --dry-run, show) the sweep."""
+    cells = load_spec(args.spec)
+    out = Path(args.out)
+    for p in (out, *out.parents):  # the nearest existing of --out must be a directory
+        if p.exists():
+            if not p.is_dir():
+                raise ConfigError(f"--out {out}: {p} is a file, not a directory")
+            break
+    if args.dry_run:
+        print(plan_table(cells, out))
+        return 0
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise ConfigError("aqrr sweep needs Ray: pip install 'aqrr[sweep]'") from None
+    address = args.address or os.environ.get("RAY_ADDRESS") or None
+    res = run_sweep(cells, out, address, args.cpus_per_cell, args.retries, args.quiet)
+    print(summary_table(cells, res))
+    if res.code == 130:
+        print(
+            "aqrr sweep: interrupted; rerun the same command to finish (finished cells are kept, interrupted "
+            "ones resume from their checkpoints)",
+            file=sys.stderr,
+        )
+    return res.code

@@ -1,0 +1,155 @@
+"""The sweep benchmark (docs/sweep.md, "Benchmark"): `aqrr sweep`'s runner on 8 cells of 30 seeds x 20
+episodes on a simulated Ray cluster (ray.cluster_utils.Cluster) of one node and of two, one CPU each.
+Prints cells/hour for each, the speed-up, and Ray's overhead share. On this machine Ray must run in a
+loopback-only network namespace:
+
+    unshare -n sh -c 'ip link set lo up; .venv/bin/python -m aqrr.commands.sweep_bench [--json]'
+
+A cell's own time is what its task spends in our code: importing torch and the learner (a worker's first
+cell only), training and evaluating. Ray's overhead is the rest of the sweep's wall time W with P nodes,
+W - (sum of the cells' own times) / P: connecting, scheduling, starting worker processes, moving results,
+disconnecting, and cells that do not pack evenly onto the nodes. W is timed in a process that has imported
+aqrr already; the cluster's own start is timed apart (on a real cluster the nodes are up before a sweep).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from aqrr.commands.sweep import run_sweep
+from aqrr.commands.sweep_spec import Cell, parse_spec
+
+
+def bench_cells(
+    n_cells: int, seeds: int, episodes: int, variant: str, scenario: str, maps: int
+) -> list[Cell]:
+    """`n_cells` cells alike but for their seeds (blocks of `seeds`): cells of one cost, so that two nodes can
+    share them evenly and what is measured is the runner, not how the cells pack."""
+    cells = [
+        {
+            "name": f"{variant}-seeds{k * seeds}",
+            "variant": variant,
+            "scenario": scenario,
+            "episodes": episodes,
+            "seeds": list(range(k * seeds, (k + 1) * seeds)),
+            "eval": {"maps": maps},
+        }
+        for k in range(n_cells)
+    ]
+    return parse_spec({"cells": cells}, "bench")
+
+
+def run_once(cells: list[Cell], nodes: int, root: Path) -> dict:
+    """One sweep of `cells` on a fresh cluster of `nodes` nodes with one CPU each."""
+    tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # short: Ray's socket paths stay < 108 chars
+    os.environ["RAY_TMPDIR"] = str(tmp)
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    from ray.cluster_utils import Cluster
+
+    t0 = time.perf_counter()
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    for _ in range(nodes - 1):
+        cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    start_s = time.perf_counter() - t0
+    out = root / f"{nodes}-node"
+    try:
+        res = run_sweep(cells, out, address=cluster.address, quiet=True)
+    finally:
+        cluster.shutdown()
+        shutil.rmtree(tmp, ignore_errors=True)
+    if res.code != 0:
+        raise RuntimeError(f"the {nodes}-node sweep failed: {res.records}")
+    records = list(res.records.values())
+    own = [r["import_s"] + r["train_s"] + r["eval_s"] for r in records]
+    overhead = res.wall_s - sum(own) / nodes
+    shutil.rmtree(out, ignore_errors=True)
+    t = res.times
+    return {
+        "parts_s": {  # where the overhead goes, as the driver and the markers saw it
+            "connect": t["connected"] - t["start"],
+            "to_first_task": min(r["started_at"] for r in records) - t["submitted"],
+            "after_last_cell": t["collected"] - max(r["finished_at"] for r in records),
+            "disconnect": t["end"] - t["collected"],
+        },
+        "nodes": nodes,
+        "cluster_start_s": start_s,
+        "sweep_wall_s": res.wall_s,
+        "cells_per_hour": len(cells) * 3600 / res.wall_s,
+        "cell_own_s": own,
+        "imports_s": sum(r["import_s"] for r in records),
+        "nodes_used": len({r["node"] for r in records}),
+        "ray_overhead_s": overhead,
+        "ray_overhead_share": overhead / res.wall_s,
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m aqrr.commands.sweep_bench", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("--cells", type=int, default=8)
+    p.add_argument("--seeds", type=int, default=30)
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--variant", default="aqrr")
+    p.add_argument("--scenario", default="random")
+    p.add_argument("--maps", type=int, default=10, help="held-out evaluation maps per cell (default 10)")
+    p.add_argument("--repeat", type=int, default=1, help="rounds of (1 node, 2 nodes); medians are reported")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    from aqrr.learning import rundir  # noqa: F401  (the runner imports torch: not part of what is timed)
+    from aqrr.study.machine import machine_info
+
+    cells = bench_cells(args.cells, args.seeds, args.episodes, args.variant, args.scenario, args.maps)
+    load_before = os.getloadavg()
+    runs: dict[int, list[dict]] = {1: [], 2: []}
+    with tempfile.TemporaryDirectory(prefix="aqrr-sweep-bench-") as root:
+        for _ in range(args.repeat):  # interleaved, so that a change of the machine's speed hits both
+            for nodes in (1, 2):
+                runs[nodes].append(run_once(cells, nodes, Path(root)))
+    median = {
+        n: {k: statistics.median(r[k] for r in rs) for k in rs[0] if k not in ("cell_own_s", "parts_s")}
+        for n, rs in runs.items()
+    }
+    result = {
+        "machine": machine_info() | {"load_before": load_before, "load_after": os.getloadavg()},
+        "setup": {k: getattr(args, k) for k in ("cells", "seeds", "episodes", "variant", "scenario", "maps")},
+        "runs": runs,
+        "median": median,
+        "speedup": median[2]["cells_per_hour"] / median[1]["cells_per_hour"],
+    }
+    print(json.dumps(result, indent=2) if args.json else report(result))
+    return 0
+
+
+def report(result: dict) -> str:
+    s, m = result["setup"], result["machine"]
+    lines = [
+        f"{s['cells']} cells of {s['seeds']} seeds x {s['episodes']} episodes ({s['variant']} on "
+        f"{s['scenario']}, {s['maps']} evaluation maps) on {m['cpu']}, {m['cores']} cores",
+        f"load average {m['load_before'][0]:.2f} before, {m['load_after'][0]:.2f} after",
+        "nodes  cluster start s  sweep s  cells/hour  cells' own s  Ray overhead s  share",
+    ]
+    for n, med in result["median"].items():
+        own = statistics.median(sum(r["cell_own_s"]) for r in result["runs"][n])
+        lines.append(
+            f"{n:<5}  {med['cluster_start_s']:>15.1f}  {med['sweep_wall_s']:>7.1f}  "
+            f"{med['cells_per_hour']:>10.0f}  {own:>12.1f}  {med['ray_overhead_s']:>14.1f}  "
+            f"{med['ray_overhead_share']:>5.1%}"
+        )
+    for n, runs in result["runs"].items():
+        parts = ", ".join(f"{k} {v:.1f} s" for k, v in runs[0]["parts_s"].items())
+        lines.append(f"{n} node(s), first run: {parts}")
+    lines.append(f"speed-up with 2 nodes: {result['speedup']:.2f}x")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
