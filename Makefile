@@ -17,13 +17,13 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
 	touch $(STAMP)
 
-# The README's test command: lint, then every test including the three slow ones (the smoke pipeline, the
-# train notebook with two workers, `aqrr bench --quick --json`).
+# The README's test command: lint, then every test including the slow ones (the smoke pipeline, the train
+# notebook with two workers, `aqrr bench --quick --json`, the Ray tests of `aqrr sweep`).
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -m "slow or not slow" -q
 
-# Everything but the three slow tests, for the edit-test loop.
+# Everything but the slow tests, for the edit-test loop.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow" -q
 
