@@ -5,15 +5,8 @@ import pytest
 import torch
 
 from aqrr.learning.config import Config
-from aqrr.learning.replay import (
-    EpisodeStager,
-    Replay,
-    Ring,
-    prioritized_keys,
-    prioritized_torch,
-    reward_prioritized,
-    reward_to_go,
-)
+from aqrr.learning.replay import Replay, Ring, prioritized_keys, prioritized_torch, reward_prioritized
+from aqrr.learning.staging import EpisodeStager, reward_to_go
 from aqrr.learning.streams import SeedStreams
 
 

@@ -21,8 +21,9 @@ from tqdm import tqdm
 from aqrr.learning.config import Config, ConfigError, check_device
 from aqrr.learning.episodes import EpisodeBook
 from aqrr.learning.learner import Learner
-from aqrr.learning.replay import EpisodeStager, extra_fields
+from aqrr.learning.replay import extra_fields
 from aqrr.learning.rundir import RunDir
+from aqrr.learning.staging import EpisodeStager
 
 PATH_PLANNING = "aqrr/PathPlanning-v0"
 
