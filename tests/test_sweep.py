@@ -461,9 +461,14 @@ def test_a_sweep_killed_and_rerun_ends_as_an_uninterrupted_one(cluster, referenc
 
         wait_for(done_and_cut, proc, "one cell done and another checkpointed")
         proc.send_signal(signal.SIGKILL)
+        # Its local Ray dies with it, but a cell's worker can take seconds to notice and may finish its cell
+        # meanwhile, leaving nothing to resume: kill the cells' workers at once too, as a crash of the
+        # machine would.
+        for worker in psutil.process_iter():
+            if _title(worker).startswith("ray::aqrr-cell:"):
+                worker.send_signal(signal.SIGKILL)
         proc.wait(timeout=60)
-        # Its Ray dies with it (Ray ties a local instance's processes to the driver's life); wait until its
-        # worker is gone too, so that the rerun's is the only one writing.
+        # Wait until every worker is gone, so that the rerun's are the only ones writing.
         wait_gone = time.monotonic() + 60
         while any(n.startswith("ray::aqrr-cell:") for n in _titles()):
             assert time.monotonic() < wait_gone, "the killed sweep's worker outlived it by 60 s"
@@ -471,6 +476,7 @@ def test_a_sweep_killed_and_rerun_ends_as_an_uninterrupted_one(cluster, referenc
     finally:
         proc.kill()
     cut = {d.name for d in out.glob("*") if (d / "checkpoint.pt").exists() and not (d / MARKER).exists()}
+    assert cut, "the cut cell finished before its worker was killed"
     rerun = cluster.sweep(spec, out, local=True)
     assert rerun.returncode == 0, rerun.stderr
     status = statuses(rerun.stdout)
