@@ -48,7 +48,7 @@ class Ring:
         E, C, D1 = n_envs, capacity, obs_dim + 1
         self.capacity = C
         self.q_cols = math.prod(next_q_shape) if next_q_shape is not None else 0
-        # Optional fields after s and s' (EXTRA_FIELDS), only for the configs that use them: the record of
+        # Optional fields after s and s' (see extra_fields), only for the configs that use them: the record of
         # every other config keeps its layout.
         widths = {"immediate": 1, "discount2": 1, "next_obs2": obs_dim}
         self.extra_cols, at = {}, _STATES + 2 * D1
