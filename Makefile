@@ -5,7 +5,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: venv test test-fast lint study smoke bench cartpole clean
+.PHONY: venv test test-fast lint study sensitivity smoke bench cartpole clean
 
 venv: $(STAMP)
 
@@ -30,9 +30,16 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .
 
-# The full study at paper scale: dvc repro over every stage in dvc.yaml.
+# The full study at paper scale: dvc repro of the report stage and every train stage it depends on.
 study: $(STAMP)
-	PATH=$(abspath $(BIN)):$$PATH $(BIN)/dvc repro
+	PATH=$(abspath $(BIN)):$$PATH $(BIN)/dvc repro report
+
+# The sensitivity study (reports/sensitivity.md): its sweep stages, then its report. `aqrr sweep` starts a
+# local Ray, which binds to the machine's network address; NETNS runs it in a loopback-only network
+# namespace (needs root). `make sensitivity NETNS=` runs it without one.
+NETNS ?= unshare -n sh -c 'ip link set lo up; exec "$$0" "$$@"'
+sensitivity: $(STAMP)
+	PATH=$(abspath $(BIN)):$$PATH $(NETNS) $(BIN)/dvc repro sensitivity
 
 # Every stage end to end at smoke size in a temporary copy (outputs kept under $$SMOKE_DIR when set).
 smoke: $(STAMP)

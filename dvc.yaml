@@ -92,7 +92,76 @@ stages:
       - runs/random/aqrr.ipynb
     params:
       - report
+    # reports/ item by item: the sensitivity stage writes reports/sensitivity.md and reports/sensitivity/.
     outs:
       - runs/report.ipynb
-      - reports:
+      - reports/README.md:
+          cache: false
+      - reports/tables:
+          cache: false
+      - reports/figures:
+          cache: false
+      - reports/notebooks:
+          cache: false
+      - reports/recordings:
+          cache: false
+
+  # The sensitivity study (`make sensitivity`): a sweep stage per question, each `aqrr sweep` of the SPEC
+  # that aqrr/study/questions.py writes from params.yaml, then its report. A sweep's directory persists
+  # between runs (DVC does not delete it first), so a rerun keeps every cell whose config hash is unchanged
+  # and trains only what changed. `aqrr sweep` starts a local Ray: run these stages inside a loopback-only
+  # network namespace on a machine where Ray must not bind to the network (the Makefile does).
+  sweep:
+    matrix:
+      name: ${sensitivity.sweeps}
+    cmd: >-
+      python -m aqrr.study.questions ${item.name} --out runs/sensitivity/${item.name}.yaml &&
+      TQDM_MININTERVAL=10 aqrr sweep runs/sensitivity/${item.name}.yaml --out runs/sensitivity/${item.name}
+    deps:
+      - aqrr/__init__.py
+      - aqrr/errors.py
+      - aqrr/world
+      - aqrr/learning
+      - aqrr/study/evaluate.py
+      - aqrr/study/questions.py
+      - aqrr/commands/sweep.py
+      - aqrr/commands/sweep_spec.py
+    params:
+      - sensitivity.seeds
+      - sensitivity.episodes
+      - sensitivity.blocked_seeds
+      - config
+      - eval
+    outs:
+      - runs/sensitivity/${item.name}.yaml
+      - runs/sensitivity/${item.name}:
+          persist: true
+
+  sensitivity:
+    cmd: >-
+      mkdir -p runs reports &&
+      jupytext --to ipynb --output - notebooks/sensitivity.py
+      | papermill --no-progress-bar - runs/sensitivity.ipynb
+      -p runs runs/sensitivity -p out reports
+      -p last_episodes ${report.last_episodes} -p n_resamples ${report.n_resamples}
+      -p bootstrap_seed ${report.bootstrap_seed}
+    deps:
+      - aqrr
+      - notebooks/sensitivity.py
+      - runs/sensitivity/reference
+      - runs/sensitivity/horizon
+      - runs/sensitivity/consistency
+      - runs/sensitivity/leave_one_out
+      - runs/sensitivity/averaging
+      - runs/sensitivity/selection
+      - runs/sensitivity/blocked
+      - runs/sensitivity/budget
+      - runs/sensitivity/shaping
+    params:
+      - report
+    outs:
+      - runs/sensitivity.ipynb
+      - reports/sensitivity.md:
+          cache: false
+      - reports/sensitivity:
           cache: false

@@ -45,6 +45,16 @@ report:
   bootstrap_seed: 0
   random_maps_shown: 6  # the paper's Fig. 10 shows six random maps
 
+# The sensitivity study (aqrr/study/questions.py, reports/sensitivity.md): every cell trains seeds 0..seeds-1
+# for `episodes` episodes (the budget question 3x as many), over `config` above, evaluated greedily on
+# eval.maps held-out maps; the blocked-scenario question trains blocked_seeds, a full study cell's.
+sensitivity:
+  # The sweeps, one DVC stage each (a test holds them equal to aqrr.study.questions.sweeps()).
+  sweeps: [reference, horizon, consistency, leave_one_out, averaging, selection, blocked, budget, shaping]
+  seeds: 30
+  episodes: 100
+  blocked_seeds: 100
+
 # `python -m aqrr.smoke` (make smoke) merges this over the values above in a temporary copy of the repo
 # and runs the same pipeline there. Nothing else reads it. Semantics stay those of the study (1000 steps
 # per episode): only the sizes shrink. One worker: starting a worker server costs a stage ~15 s on a slow
@@ -55,3 +65,4 @@ smoke:
   eval: {maps: 3}
   trace: {seeds: 1, episodes: 2}
   report: {n_resamples: 200, random_maps_shown: 3}
+  sensitivity: {seeds: 2, episodes: 3, blocked_seeds: 2}

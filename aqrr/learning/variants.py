@@ -63,6 +63,15 @@ VARIANTS: dict[str, Variant] = {
             "C3",
             "paper method",
         ),
+        # AQRR with one improvement left out each, for the sensitivity study's leave-one-out question.
+        Variant(
+            "redist_select",
+            _BASE.replace(redistribution="paper", selection="reward_prioritized"),
+            "redistribution + selection",
+            "C7",
+            "sensitivity",
+        ),
+        Variant("redist_avg", _BASE.replace(avg_k=5, redistribution="paper"), "redistribution + averaging", "C8", "sensitivity"),
     )
 }
 

@@ -150,13 +150,15 @@ def _candidate(u, pos, out):
     return n, at
 
 
-@functools.lru_cache(maxsize=8192)
+# 16384: more than a 100-seed x 100-episode training draws, so the next training in the same process (a
+# sweep's worker runs cell after cell, all on the same seeds' maps) finds every map already drawn.
+@functools.lru_cache(maxsize=16384)
 def _random_map(map_seed: int) -> Map:
     # The usual draws: count and heading, one batch of circles, one each for start and goal.
     return _draw_random_map(map_seed, first_draws=2 + 3 * CIRCLE_BATCH + 4 * POINT_BATCH)
 
 
-@functools.lru_cache(maxsize=8192)
+@functools.lru_cache(maxsize=16384)
 def _blocked_map(map_seed: int) -> Map:
     return _draw_random_map(map_seed, 2 + 3 * CIRCLE_BATCH + 4 * POINT_BATCH, min_detour=BLOCKED_MIN_DETOUR)
 
