@@ -2,7 +2,9 @@
 
 Copies the repository (without .venv, runs, caches or the DVC cache) to $SMOKE_DIR or a temporary folder,
 merges the ``smoke:`` section of params.yaml over the study protocol there, runs ``dvc repro`` (every train
-stage and the report) and checks that the report, the tables, the figures and the recordings exist.
+stage and the report, every sensitivity sweep and its report) and checks that the reports, the tables, the
+figures and the recordings exist. The sweeps start a local Ray, so the whole run goes inside a loopback-only
+network namespace (`NETNS`); where none can be made (no root, no ``unshare``), only the main study runs.
 Nothing outside the copy is touched. With $SMOKE_DIR set, the copy and its outputs stay there.
 """
 
@@ -74,17 +76,30 @@ def prepare(dest: Path) -> Path:
     return work
 
 
-def expected_stages() -> int:
-    """A train stage per study scenario and variant, and the report."""
+NETNS = ["unshare", "-n", "sh", "-c", 'ip link set lo up; exec "$0" "$@"']
+"""A fresh network namespace with only loopback up, so that Ray binds to nothing outside the machine."""
+SENSITIVITY_FILES = ("reports/sensitivity.md", "reports/sensitivity/figures/horizon.png")
+
+
+def can_isolate() -> bool:
+    return os.geteuid() == 0 and all(shutil.which(t) for t in ("unshare", "ip"))
+
+
+def expected_stages(sensitivity: bool = True) -> int:
+    """A train stage per study scenario and variant, and the report; a sweep stage per sensitivity sweep
+    and its report."""
     from aqrr.learning.variants import study_variants
+    from aqrr.study.questions import sweeps
     from aqrr.world.scenarios import study_scenarios
 
-    return len(study_scenarios()) * len(study_variants()) + 1
+    study = len(study_scenarios()) * len(study_variants()) + 1
+    return study + (len(sweeps()) + 1 if sensitivity else 0)
 
 
-def check(work: Path) -> list[str]:
+def check(work: Path, sensitivity: bool = True) -> list[str]:
     """What is missing from a finished smoke run (empty when all is there)."""
-    missing, stages = [], expected_stages()
+    missing, stages = [], expected_stages(sensitivity)
+    trains = expected_stages(False) - 1
     for rel in (
         "reports/README.md",
         "reports/tables/table2_fixed.md",
@@ -99,14 +114,15 @@ def check(work: Path) -> list[str]:
         "reports/notebooks/report.html",
         "reports/recordings/greedy_paths.rrd",
         "dvc.lock",
+        *(SENSITIVITY_FILES if sensitivity else ()),
     ):
         if not (work / rel).is_file():
             missing.append(rel)
-    if len(list((work / "runs").glob("*/*.rrd"))) != stages - 1:
+    if len(list((work / "runs").glob("*/*.rrd"))) != trains:
         missing.append("runs/<scenario>/<variant>.rrd for every train stage")
-    if len(list((work / "metrics").glob("*.json"))) != stages - 1:
+    if len(list((work / "metrics").glob("*.json"))) != trains:
         missing.append("metrics/<scenario>-<variant>.json for every train stage")
-    if len(list((work / "reports" / "notebooks").glob("train-*.html"))) != stages - 1:
+    if len(list((work / "reports" / "notebooks").glob("train-*.html"))) != trains:
         missing.append("reports/notebooks/train-<scenario>-<variant>.html for every train stage")
     lock = yaml.safe_load((work / "dvc.lock").read_text()) if (work / "dvc.lock").exists() else {}
     if len(lock.get("stages", {})) != stages:
@@ -124,9 +140,17 @@ def main() -> int:
     # The stages call jupytext, papermill, jupyter and python through PATH: put this interpreter's first.
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
     env.pop("SMOKE_DIR", None)
-    print(f"smoke: dvc repro in {work}", flush=True)
-    proc = subprocess.run(["dvc", "repro"], cwd=work, env=env)
-    missing = check(work) if proc.returncode == 0 else ["dvc repro failed"]
+    env["RAY_USAGE_STATS_ENABLED"] = "0"
+    sensitivity = can_isolate()
+    if sensitivity:
+        cmd = [*NETNS, "dvc", "repro"]
+    else:
+        cmd = ["dvc", "repro", "report"]
+        print("smoke: no loopback-only network namespace here (needs root, unshare and ip), so no Ray: the")
+        print("smoke: sensitivity stages are left out")
+    print(f"smoke: {' '.join(cmd[-2:]) if sensitivity else ' '.join(cmd)} in {work}", flush=True)
+    proc = subprocess.run(cmd, cwd=work, env=env)
+    missing = check(work, sensitivity) if proc.returncode == 0 else ["dvc repro failed"]
     elapsed = time.time() - t0
     try:
         if missing:

@@ -71,7 +71,13 @@ VARIANTS: dict[str, Variant] = {
             "C7",
             "sensitivity",
         ),
-        Variant("redist_avg", _BASE.replace(avg_k=5, redistribution="paper"), "redistribution + averaging", "C8", "sensitivity"),
+        Variant(
+            "redist_avg",
+            _BASE.replace(avg_k=5, redistribution="paper"),
+            "redistribution + averaging",
+            "C8",
+            "sensitivity",
+        ),
     )
 }
 

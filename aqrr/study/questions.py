@@ -87,12 +87,14 @@ QUESTIONS: dict[str, Question] = {
         Question(
             "consistency",
             "Consistency: does the double counting help?",
-            "The paper's target counts the future twice (r′ and γQ̂(s′)); a consistent Monte-Carlo target, "
-            "or plain n-step returns, does as well",
+            "The double counting helps: the paper's target, which counts the future twice (r′ and "
+            "γQ̂(s′)), beats a consistent Monte-Carlo target",
             (
                 _ref("redistribution", "paper", "redist_only"),
                 Arm("redistribution", "consistent", "redist_only", {"redistribution": "consistent"}),
-                Arm("redistribution", "mixed β = 0.5", "redist_only", {"redistribution": "mixed", "beta": 0.5}),
+                Arm(
+                    "redistribution", "mixed β = 0.5", "redist_only", {"redistribution": "mixed", "beta": 0.5}
+                ),
                 _ref("n-step (MS-DDQN)", "n = 3", "ms_ddqn"),
                 Arm("n-step (MS-DDQN)", "n = 10", "ms_ddqn", {"n_step": 10}),
                 Arm("n-step (MS-DDQN)", "n = 30", "ms_ddqn", {"n_step": 30}),
@@ -153,18 +155,26 @@ QUESTIONS: dict[str, Question] = {
             "100 episodes favour whatever learns fastest: with three times the episodes DDQN closes the gap",
             tuple(
                 arm
-                for v, label in (("ddqn", "DDQN"), ("redist_only", "redistribution only"), ("aqrr", "AQRR-DDQN"))
+                for v, label in (
+                    ("ddqn", "DDQN"),
+                    ("redist_only", "redistribution only"),
+                    ("aqrr", "AQRR-DDQN"),
+                )
                 for arm in (_ref(label, "100 episodes", v), Arm(label, "300 episodes", v, budget=3))
             ),
         ),
         Question(
             "shaping",
             "Shaping: the progress term at a tenth of its weight",
-            "The shaping term 10·Δd/diagonal makes rewards dense: with less shaping (progress_scale = 1) "
-            "AQRR's lead over DDQN changes",
+            "AQRR's gain needs the dense rewards of the shaping term 10·Δd/diagonal: with a tenth of it "
+            "(progress_scale = 1) its lead over DDQN shrinks",
             tuple(
                 arm
-                for v, label in (("ddqn", "DDQN"), ("redist_only", "redistribution only"), ("aqrr", "AQRR-DDQN"))
+                for v, label in (
+                    ("ddqn", "DDQN"),
+                    ("redist_only", "redistribution only"),
+                    ("aqrr", "AQRR-DDQN"),
+                )
                 for arm in (
                     _ref(label, "progress_scale = 10", v),
                     Arm(label, "progress_scale = 1", v, {"progress_scale": 1.0}),
@@ -210,7 +220,9 @@ def spec(sweep: str, params: dict) -> dict:
         seeds = {k: int(size[k]) for k in ("seeds", "blocked_seeds")}
         episodes = int(size["episodes"])
     except (KeyError, TypeError, ValueError) as err:
-        raise ConfigError(f"params: sensitivity.seeds, .blocked_seeds, .episodes, config, eval.maps: {err}") from None
+        raise ConfigError(
+            f"params: sensitivity.seeds, .blocked_seeds, .episodes, config, eval.maps: {err}"
+        ) from None
     cells = {}
     for q in QUESTIONS.values():
         for arm in q.arms:

@@ -126,6 +126,11 @@ def render_notebooks(notebooks: list[Path], out_dir: Path) -> list[Path]:
 
 def render_readme(values: dict) -> str:
     """README.md from its template and one mapping of named values (see `_readme_values`)."""
+    return render_template(README_TEMPLATE, values)
+
+
+def render_template(name: str, values: dict) -> str:
+    """A Markdown template of aqrr/data/ filled from one mapping; a value it lacks is an error."""
     import jinja2
 
     env = jinja2.Environment(
@@ -135,7 +140,7 @@ def render_readme(values: dict) -> str:
         lstrip_blocks=True,
         autoescape=False,
     )
-    text = resources.files("aqrr").joinpath(README_TEMPLATE).read_text()
+    text = resources.files("aqrr").joinpath(name).read_text()
     return env.from_string(text).render(values)
 
 

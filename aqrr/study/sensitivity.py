@@ -1,0 +1,183 @@
+"""The sensitivity report (reports/sensitivity.md): each question of `aqrr.study.questions` as a figure, a
+table and an answer computed from the cells that `aqrr sweep` wrote under runs/sensitivity/.
+
+Measures are the main report's (`aqrr.study.trainings.per_training`: the last ``last`` episodes of each
+training), plus the greedy evaluation per training: the share of its evaluation maps it reached the goal
+on, and its mean path length over the shortest path where it did. Intervals are 95% bootstrap CIs over
+trainings; a comparison of two arms of one scenario is paired by seed (`aqrr.study.paired`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from aqrr.learning import variants
+from aqrr.learning.rundir import RunDir
+from aqrr.study import paired, stats
+from aqrr.study.questions import QUESTIONS, Arm, Question, cell_of
+from aqrr.study.tables import Options
+from aqrr.study.trainings import per_training
+
+MARKER = "sweep.json"  # aqrr.commands.sweep's, without importing Ray
+METRICS = {
+    "average_reward_per_step": "reward per step",
+    "success": "success rate",
+    "success_steps": "steps (episodes that reached the goal)",
+    "average_return": "return",
+    "greedy_success": "greedy success rate",
+    "greedy_optimality": "greedy path / shortest path",
+}
+"""The measures of every table, by per-training column, with the label tables and figures show."""
+HIGHER = {"success_steps": False, "greedy_optimality": False}
+"""Measures where lower is better (every other one: higher)."""
+
+
+@dataclass
+class Sensitivity:
+    """The loaded cells: a per-training frame (one row per seed) by (sweep, cell name), and the cells'
+    compute times from their completion markers."""
+
+    cells: dict[tuple[str, str], pd.DataFrame]
+    times: dict[tuple[str, str], float] = field(default_factory=dict)
+    opt: Options = field(default_factory=Options)
+
+    def frame(self, q: Question, arm: Arm, scenario: str) -> pd.DataFrame:
+        return self.cells[cell_of(q, arm, scenario)]
+
+    def arm(self, q: Question, level: str, series: str | None = None) -> Arm:
+        """The arm of ``q`` at ``level`` (and in ``series``, where levels repeat across series)."""
+        hits = [a for a in q.arms if a.level == level and (series is None or a.series == series)]
+        if len(hits) != 1:
+            raise KeyError(f"question {q.name}: {len(hits)} arms at level {level!r} in series {series!r}")
+        return hits[0]
+
+    def values(self, q: Question, level: str, scenario: str, series: str | None = None, metric=None):
+        return self.frame(q, self.arm(q, level, series), scenario)[metric or q.metric]
+
+    def reference(self, scenario: str, variant: str) -> pd.DataFrame:
+        """A variant at the study's protocol on a scenario: the reference cell, or the blocked question's."""
+        for q in QUESTIONS.values():
+            if scenario in q.scenarios:
+                for a in q.arms:
+                    if a.variant == variant and not a.set and a.budget == 1:
+                        return self.frame(q, a, scenario)
+        raise KeyError(f"no reference cell of {variant} on {scenario}")
+
+
+def per_training_greedy(eval_table: pd.DataFrame) -> pd.DataFrame:
+    """Per seed: the share of evaluation maps reached and the mean optimality ratio where reached."""
+    g = eval_table.groupby("seed")
+    return pd.DataFrame(
+        {
+            "greedy_success": g["success"].mean().astype(float),
+            "greedy_optimality": g["optimality_ratio"].mean(),
+        }
+    )
+
+
+def load_cell(path: Path, last: int) -> tuple[pd.DataFrame, float]:
+    d = RunDir(path)
+    if not (path / MARKER).is_file():
+        raise FileNotFoundError(f"no finished cell at {path} (no {MARKER}); run `make sensitivity`")
+    frame = per_training(d.read_episodes(), last)
+    if d.has_eval():
+        frame = frame.join(per_training_greedy(d.read_eval()[0]))
+    marker = json.loads((path / MARKER).read_text())
+    return frame, float(marker.get("train_s", np.nan)) + float(marker.get("eval_s", np.nan))
+
+
+def load(runs: str | Path, opt: Options) -> Sensitivity:
+    """Every cell the questions declare, from runs/<sweep>/<cell>/."""
+    runs = Path(runs)
+    out = Sensitivity({}, {}, opt)
+    for q in QUESTIONS.values():
+        for a in q.arms:
+            for s in q.scenarios:
+                key = cell_of(q, a, s)
+                if key not in out.cells:
+                    out.cells[key], out.times[key] = load_cell(runs.joinpath(*key), opt.last)
+    return out
+
+
+# --- tables ------------------------------------------------------------------------------------------
+
+
+def table(sens: Sensitivity, q: Question) -> pd.DataFrame:
+    """One row per (scenario, arm): every measure's mean with its CI and n, and the paired difference of
+    the question's measure against DDQN at the study's protocol on the same scenario and seeds."""
+    rows = []
+    for s in q.scenarios:
+        base = sens.reference(s, variants.BASELINE)[q.metric]
+        for a in q.arms:
+            f = sens.frame(q, a, s)
+            row = {"scenario": s, "series": a.series, "level": a.level, "cell": "/".join(cell_of(q, a, s))}
+            row["trainings"] = len(f)
+            for m in METRICS:
+                est = stats.mean_ci(f[m], **sens.opt.boot) if m in f else stats.NAN
+                row |= {m: est.value, f"{m}_low": est.low, f"{m}_high": est.high, f"{m}_n": est.n}
+            d = paired.difference(f[q.metric], base, **sens.opt.boot)
+            row |= {"vs_ddqn": d.est.value, "vs_ddqn_low": d.est.low, "vs_ddqn_high": d.est.high}
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _cell(v: float, lo: float, hi: float, digits: int = 3, signed: bool = False) -> str:
+    if np.isnan(v):
+        return "n/a"
+    f = f"{{:{'+' if signed else ''}.{digits}f}}"
+    return f"{f.format(v)} [{f.format(lo)}, {f.format(hi)}]"
+
+
+def table_markdown(df: pd.DataFrame, q: Question) -> str:
+    cols = ["scenario", "arm", "trainings", *METRICS.values(), f"{METRICS[q.metric]} − DDQN (paired)"]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in df.itertuples(index=False):
+        r = r._asdict()
+        cells = [r["scenario"], f"{r['series']}: {r['level']}", str(r["trainings"])]
+        for m in METRICS:
+            c = _cell(r[m], r[f"{m}_low"], r[f"{m}_high"], 3 if m != "success_steps" else 1)
+            cells.append(c if r[f"{m}_n"] == r["trainings"] or np.isnan(r[m]) else f"{c} (n = {r[f'{m}_n']})")
+        cells.append(_cell(r["vs_ddqn"], r["vs_ddqn_low"], r["vs_ddqn_high"], signed=True))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# --- figures -----------------------------------------------------------------------------------------
+
+
+def figure(sens: Sensitivity, q: Question):
+    """The question's measure against the swept value, per scenario, with 95% CIs and the DDQN and AQRR
+    reference lines (their CIs shaded)."""
+    import matplotlib.pyplot as plt
+
+    levels = list(dict.fromkeys(a.level for a in q.arms))
+    series = list(dict.fromkeys(a.series for a in q.arms))
+    fig, axes = plt.subplots(
+        1, len(q.scenarios), figsize=(max(5.0, 1.1 * len(levels)) * len(q.scenarios), 3.8)
+    )
+    axes = np.atleast_1d(axes)
+    for ax, s in zip(axes, q.scenarios, strict=True):
+        for name, colour in ((variants.BASELINE, "0.35"), (variants.method(), "C3")):
+            est = stats.mean_ci(sens.reference(s, name)[q.metric], **sens.opt.boot)
+            ax.axhline(est.value, color=colour, lw=1, ls="--", label=f"{variants.label(name)} (protocol)")
+            ax.axhspan(est.low, est.high, color=colour, alpha=0.12, lw=0)
+        for i, name in enumerate(series):
+            arms = [a for a in q.arms if a.series == name]
+            x = [levels.index(a.level) + 0.12 * (i - (len(series) - 1) / 2) for a in arms]
+            ests = [stats.mean_ci(sens.frame(q, a, s)[q.metric], **sens.opt.boot) for a in arms]
+            y = np.array([e.value for e in ests])
+            err = np.array([[e.value - e.low for e in ests], [e.high - e.value for e in ests]])
+            ax.errorbar(x, y, yerr=err, fmt="o-" if len(series) > 1 else "o", capsize=3, label=name, ms=4)
+        ax.set_xticks(range(len(levels)), levels, rotation=20 if len(levels) > 4 else 0, fontsize=8)
+        ax.set_title(f"{s} scenario", fontsize=9)
+        ax.set_ylabel(METRICS[q.metric], fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1].legend(fontsize=7, loc="best")
+    fig.suptitle(q.title, fontsize=10)
+    fig.tight_layout()
+    return fig

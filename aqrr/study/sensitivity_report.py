@@ -1,0 +1,109 @@
+"""reports/sensitivity.md and reports/sensitivity/ (tables as Markdown and CSV, figures as PNG), from the
+loaded cells (`aqrr.study.sensitivity`) and the answers (`aqrr.study.answers`); notebooks/sensitivity.py
+calls `write_report`. Every number in the text comes from the cells; the template is
+aqrr/data/sensitivity.md.j2.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from aqrr.learning import variants
+from aqrr.study import answers, paired, sensitivity
+from aqrr.study.questions import QUESTIONS, REFERENCE, sweeps
+from aqrr.study.report import render_template
+from aqrr.study.tables import Options
+
+TEMPLATE = "data/sensitivity.md.j2"
+FOLDER = "sensitivity"
+"""reports/<FOLDER>/ holds the tables and figures; reports/<FOLDER>.md is the report."""
+
+
+def _holm(tests: dict) -> dict[tuple[str, str], bool]:
+    """Whether each (question, scenario) test excludes 0 after a Holm correction over all of them."""
+    keys = list(tests)
+    adjusted = paired.holm([tests[k].p(0.0) for k in keys])
+    return {k: bool(a < paired.ALPHA) for k, a in zip(keys, adjusted, strict=True)}
+
+
+def _closing_rows(found: dict[str, answers.Answer], survive: dict) -> list[dict]:
+    rows = []
+    for name, a in found.items():
+        q = QUESTIONS[name]
+        cells = []
+        for s in q.scenarios:
+            held = survive.get((name, s)) or a.verdicts[s] in ("no difference", "not testable here")
+            cells.append(f"{a.verdicts[s]} ({s}{'' if held else ', not after Holm'})")
+        rows.append(
+            {"question": name, "explanation": q.explanation, "test": a.test, "verdicts": "; ".join(cells)}
+        )
+    return rows
+
+
+def _seeds(sens: sensitivity.Sensitivity, sweep: str) -> int:
+    return max((len(f) for (sw, _), f in sens.cells.items() if sw == sweep), default=0)
+
+
+def _sizes(sens: sensitivity.Sensitivity) -> dict:
+    return {
+        "cells": len(sens.cells),
+        "per_sweep": {sw: sum(1 for k in sens.cells if k[0] == sw) for sw in sweeps()},
+        "seeds": _seeds(sens, REFERENCE),
+        "blocked_seeds": _seeds(sens, "blocked"),
+        "compute_min": float(np.nansum(list(sens.times.values()))) / 60,
+    }
+
+
+def write_report(runs: str | Path, out: str | Path, opt: Options, started: float | None = None) -> Path:
+    """Load every cell under ``runs`` (runs/sensitivity), write the tables and figures under
+    ``out``/sensitivity/ and the report ``out``/sensitivity.md; return the report's path."""
+    import matplotlib.pyplot as plt
+
+    started = time.time() if started is None else started
+    out = Path(out)
+    folder = out / FOLDER
+    (folder / "tables").mkdir(parents=True, exist_ok=True)
+    (folder / "figures").mkdir(parents=True, exist_ok=True)
+    sens = sensitivity.load(runs, opt)
+    found = {name: answer(sens) for name, answer in answers.ANSWERS.items()}
+    sections, tests = [], {}
+    for name, q in QUESTIONS.items():
+        df = sensitivity.table(sens, q)
+        df.to_csv(folder / "tables" / f"{name}.csv", index=False)
+        md = sensitivity.table_markdown(df, q)
+        (folder / "tables" / f"{name}.md").write_text(md + "\n")
+        fig = sensitivity.figure(sens, q)
+        fig.savefig(folder / "figures" / f"{name}.png", dpi=110)
+        plt.close(fig)
+        a = found[name]
+        tests |= {(name, s): a.pairs[s] for s in q.scenarios}
+        sections.append(
+            {
+                "name": name,
+                "title": q.title,
+                "explanation": q.explanation,
+                "metric": sensitivity.METRICS[q.metric],
+                "figure": f"{FOLDER}/figures/{name}.png",
+                "table": md,
+                "answer": a.text,
+            }
+        )
+    survive = _holm(tests)
+    values = {
+        "sections": sections,
+        "closing": _closing_rows(found, survive),
+        "sizes": _sizes(sens),
+        "last": opt.last,
+        "n_resamples": opt.n_resamples,
+        "baseline": variants.label(variants.BASELINE),
+        "method": variants.label(variants.method()),
+        "tests": len(tests),
+        "survivors": sum(survive.values()),
+        "elapsed": f"{time.time() - started:.0f}",
+    }
+    path = out / f"{FOLDER}.md"
+    path.write_text(render_template(TEMPLATE, values))
+    return path

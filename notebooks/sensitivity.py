@@ -1,0 +1,52 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.6
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # The sensitivity report
+#
+# Reads every cell of the sensitivity sweeps under `runs` (`<runs>/<sweep>/<cell>/`, written by
+# `aqrr sweep`), writes `out/sensitivity.md` with its tables (Markdown + CSV) and figures (PNG) under
+# `out/sensitivity/`, and shows the closing verdicts here. The questions are declared in
+# `aqrr/study/questions.py`, their answers computed in `aqrr/study/answers.py`.
+
+# %%
+import time
+from pathlib import Path
+
+from IPython.display import Markdown, display
+
+from aqrr.study import sensitivity_report
+from aqrr.study.tables import Options
+
+# %% tags=["parameters"]
+runs = "runs/sensitivity"  # the sweeps' folder: <runs>/<sweep>/<cell>/
+out = "reports"
+last_episodes = 10  # measures over the last episodes of each training, as in the main report
+n_resamples = 5000  # bootstrap resamples per interval
+bootstrap_seed = 0
+
+# %%
+started = time.time()
+opt = Options(last=int(last_episodes), n_resamples=int(n_resamples), seed=int(bootstrap_seed))
+report = sensitivity_report.write_report(runs, out, opt, started=started)
+print(f"wrote {report} in {time.time() - started:.1f} s")
+
+# %% [markdown]
+# ## What explains AQRR's gain
+
+# %%
+text = Path(report).read_text()
+display(Markdown(text[text.index("## What explains") : text.index("<a id=")]))

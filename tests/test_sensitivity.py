@@ -1,0 +1,214 @@
+"""The sensitivity study: its questions' SPECs (aqrr.study.questions), the answers' tests on per-training
+frames whose effects are known (aqrr.study.answers), and the pipeline's lists. The report written from real
+cells is the smoke pipeline's (tests/test_smoke.py)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from aqrr.commands.sweep_spec import load_spec
+from aqrr.errors import ConfigError
+from aqrr.learning import variants
+from aqrr.study import answers, paired, questions, sensitivity
+from aqrr.study.questions import QUESTIONS, REFERENCE, cell_of, spec, sweeps
+from aqrr.study.tables import Options
+
+REPO = Path(__file__).resolve().parent.parent
+PARAMS = yaml.safe_load((REPO / "params.yaml").read_text())
+SEEDS = 12
+
+
+def _specs(tmp_path, params=PARAMS) -> dict[str, list]:
+    out = {}
+    for sw in sweeps():
+        path = tmp_path / f"{sw}.yaml"
+        path.write_text(yaml.safe_dump(spec(sw, params), sort_keys=False, allow_unicode=True))
+        out[sw] = load_spec(path)
+    return out
+
+
+def test_the_pipeline_lists_every_sweep_and_the_report_reads_them_all():
+    assert PARAMS["sensitivity"]["sweeps"] == list(sweeps())
+    stage = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]["sensitivity"]
+    assert {f"runs/sensitivity/{sw}" for sw in sweeps()} <= set(stage["deps"])
+    assert set(answers.ANSWERS) == set(QUESTIONS)
+
+
+def test_every_sweep_spec_is_valid_and_every_arm_has_exactly_one_cell(tmp_path):
+    cells = _specs(tmp_path)
+    where = {(sw, c.name): c for sw, cs in cells.items() for c in cs}
+    assert len(where) == sum(map(len, cells.values()))  # no cell twice
+    n = PARAMS["sensitivity"]["seeds"]
+    for q in QUESTIONS.values():
+        for arm in q.arms:
+            for s in q.scenarios:
+                c = where[cell_of(q, arm, s)]
+                assert (c.variant, c.scenario) == (arm.variant, s)
+                assert c.seeds == tuple(range(PARAMS["sensitivity"][q.seeds]))  # 0..n-1 everywhere: paired
+                assert c.config.episodes == PARAMS["sensitivity"]["episodes"] * arm.budget
+                for k, v in arm.set.items():
+                    assert getattr(c.config, k) == v
+                # Table 1 under every cell, unless the arm changes it
+                for k, v in PARAMS["config"].items():
+                    if k not in arm.set and k != "eps_decay_episodes":
+                        assert getattr(c.config, k) == v, (c.name, k)
+                assert c.config.eps_decay_episodes == PARAMS["config"]["eps_decay_episodes"] * arm.budget
+    # Reference cells are each variant at the protocol, shared by every question that shows it.
+    ref = {c.name: c for c in cells[REFERENCE]}
+    assert ref["fixed-ddqn"].config == variants.preset("ddqn").replace(**PARAMS["config"], episodes=100)
+    assert (
+        ref["random-ddqn"].seeds == tuple(range(n)) and ref["random-ddqn"].eval_maps == PARAMS["eval"]["maps"]
+    )
+    assert ref["fixed-ddqn"].eval_maps is None  # one map
+    blocked = cells["blocked"]
+    assert {c.variant for c in blocked} == set(variants.study_variants())
+    assert {len(c.seeds) for c in blocked} == {PARAMS["sensitivity"]["blocked_seeds"]}
+
+
+def test_the_grid_is_the_issue_s():
+    q = QUESTIONS
+    assert [float(a.set.get("gamma", 0.6)) for a in q["horizon"].arms if a.variant == "ddqn"] == [
+        0.6,
+        0.75,
+        0.84,
+        0.9,
+        0.95,
+    ]
+    assert {a.set.get("redistribution") for a in q["consistency"].arms if a.variant == "redist_only"} == {
+        None,
+        "consistent",
+        "mixed",
+    }
+    lo = {a.variant: a.set for a in q["leave_one_out"].arms}
+    assert (
+        variants.preset("redist_select").avg_k == 1
+        and variants.preset("redist_select").selection != "uniform"
+    )
+    assert variants.preset("redist_avg").avg_k == 5 and variants.preset("redist_avg").selection == "uniform"
+    assert lo["aqrr"] in ({}, {"prio_key": "reward"})
+    assert {a.budget for a in q["budget"].arms} == {1, 3}
+    assert {a.set.get("progress_scale") for a in q["shaping"].arms} == {None, 1.0}
+    assert variants.study_variants() == tuple(a.variant for a in q["blocked"].arms)
+
+
+def test_a_smoke_size_spec_shrinks_only_the_sizes(tmp_path):
+    small = {
+        **PARAMS,
+        "sensitivity": {**PARAMS["sensitivity"], "seeds": 2, "episodes": 3, "blocked_seeds": 2},
+    }
+    cells = _specs(tmp_path, small)
+    assert {len(c.seeds) for cs in cells.values() for c in cs} == {2}
+    assert {c.config.episodes for c in cells["budget"]} == {9}  # the 100-episode arms are reference cells
+
+
+def test_a_bad_sweep_name_or_params_is_one_line(tmp_path):
+    with pytest.raises(ConfigError, match="unknown sweep 'nope'; choose one of: reference, horizon"):
+        spec("nope", PARAMS)
+    with pytest.raises(ConfigError, match="params: sensitivity"):
+        spec("horizon", {"config": {}})
+    out = tmp_path / "x.yaml"
+    r = subprocess.run(
+        [sys.executable, "-m", "aqrr.study.questions", "nope", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "unknown sweep" in r.stderr
+    assert not out.exists()
+
+
+# --- answers on frames with known effects ------------------------------------------------------------
+
+
+def _frame(mean: float, rng, metric_noise=0.001) -> pd.DataFrame:
+    """A per-training frame of SEEDS seeds whose every measure is `mean` plus small noise."""
+    noise = rng.normal(0, metric_noise, SEEDS)
+    cols = {m: mean + noise for m in sensitivity.METRICS}
+    return pd.DataFrame(cols, index=pd.Index(range(SEEDS), name="seed"))
+
+
+def _sens(effects: dict[tuple[str, str], float], default: float = 1.0) -> sensitivity.Sensitivity:
+    """Every declared cell at `default`, except the (sweep, cell name) keys of `effects`."""
+    rng = np.random.default_rng(0)
+    cells = {}
+    for q in QUESTIONS.values():
+        for a in q.arms:
+            for s in q.scenarios:
+                key = cell_of(q, a, s)
+                cells[key] = _frame(effects.get(key, default), rng)
+    return sensitivity.Sensitivity(cells, {k: 1.0 for k in cells}, Options(n_resamples=400))
+
+
+def test_horizon_a_longer_gamma_that_matches_redistribution_is_no_difference_or_supported():
+    # redistribution +0.1 over DDQN at 0.6; DDQN at 0.9 gets all of it, on the fixed map only
+    red = {(REFERENCE, f"{s}-redist_only"): 1.1 for s in ("fixed", "random")}
+    sens = _sens({**red, ("horizon", "fixed-ddqn-gamma=0.9"): 1.1})
+    a = answers.horizon(sens)
+    assert a.verdicts["fixed"] == "no difference" and "γ = 0.9" in a.text and "100%" in a.text
+    assert a.verdicts["random"] == "not supported"  # DDQN is 0.1 below at every γ
+    sens = _sens({**red, ("horizon", "fixed-ddqn-gamma=0.9"): 1.3})
+    assert answers.horizon(sens).verdicts["fixed"] == "supported"
+
+
+def test_consistency_and_leave_one_out_verdicts_follow_the_sign():
+    sens = _sens({("consistency", "fixed-redist_only-redistribution=consistent"): 0.8})
+    a = answers.consistency(sens)
+    assert a.verdicts == {"fixed": "supported", "random": "no difference"}
+    sens = _sens({("leave_one_out", "random-aqrr-prio_key=reward"): 1.2})
+    assert answers.leave_one_out(sens).verdicts == {"fixed": "no difference", "random": "not supported"}
+
+
+def test_a_lead_that_shrinks_with_more_episodes_supports_the_budget_explanation():
+    # AQRR +0.2 over DDQN at 100 episodes, +0.05 at 300: the lead changes by -0.15 on both scenarios
+    eff = {}
+    for s in ("fixed", "random"):
+        eff[(REFERENCE, f"{s}-aqrr")] = 1.2
+        eff[("budget", f"{s}-aqrr-budget=3x")] = 1.05
+    a = answers.budget(_sens(eff))
+    assert a.verdicts == {"fixed": "supported", "random": "supported"}
+    assert a.pairs["fixed"].est.value == pytest.approx(-0.15, abs=0.003)
+
+
+def test_diff_of_diffs_and_two_groups_are_the_hand_computed_values():
+    idx = pd.Index(range(4), name="seed")
+    a, b = pd.Series([3.0, 5, 4, 6], idx), pd.Series([1.0, 1, 2, 2], idx)
+    c, d = pd.Series([2.0, 2, 2, 3], idx), pd.Series([1.0, 2, 1, 1], idx)
+    sens = _sens({})
+    dd = answers.diff_of_diffs(a, b, c, d, sens)
+    assert dd.est.value == pytest.approx(np.mean((a - b) - (c - d)))
+    assert dd.est.low <= dd.est.value <= dd.est.high and dd.est.n == 4
+    g = answers.two_groups_pct(a, b, c, d, sens)
+    assert g.est.value == pytest.approx(100 * (a.mean() / b.mean() - c.mean() / d.mean()))
+    # a seed missing from one of the four cells drops that seed, as paired.difference does
+    dd3 = answers.diff_of_diffs(a, b, c.drop(0), d, sens)
+    assert dd3.est.n == 3
+
+
+def test_the_blocked_lead_is_compared_with_the_random_maps_lead():
+    eff = {("blocked", "blocked-aqrr"): 1.5, (REFERENCE, "random-aqrr"): 1.1}
+    a = answers.blocked(_sens(eff))
+    assert a.verdicts == {"blocked": "supported"}
+    assert a.pairs["blocked"].est.value == pytest.approx(40.0, abs=0.5)  # +50% against +10%
+
+
+def test_every_answer_runs_and_every_table_and_figure_is_made():
+    sens = _sens({})
+    for name, q in QUESTIONS.items():
+        a = answers.ANSWERS[name](sens)
+        assert set(a.verdicts) == set(q.scenarios) and set(a.verdicts.values()) <= set(answers.VERDICTS)
+        df = sensitivity.table(sens, q)
+        assert len(df) == len(q.arms) * len(q.scenarios)
+        assert sensitivity.table_markdown(df, q).count("\n") == len(df) + 1
+        import matplotlib.pyplot as plt
+
+        plt.close(sensitivity.figure(sens, q))
+    p = paired.difference(
+        sens.cells[(REFERENCE, "fixed-aqrr")]["success"], sens.cells[(REFERENCE, "fixed-ddqn")]["success"]
+    )
+    assert answers.verdict(p) in answers.VERDICTS
+    assert questions.question("horizon").metric == "average_reward_per_step"
