@@ -129,14 +129,15 @@ def horizon(sens: Sensitivity) -> Answer:
         pct = paired.ratio_pct(best, red, **_boot(sens))
         gain = np.nanmean(red) - np.nanmean(ddqn0)
         share = (np.nanmean(best) - np.nanmean(ddqn0)) / gain if gain else np.nan
+        recovers = "n/a" if np.isnan(share) else f"{share:.0%}"
         words = _side_words(d, "above it", "indistinguishable from it", "below it")
         return (
             f"DDQN at {g} − redistribution only at {gammas[0]}",
             d,
-            f"DDQN's best discount, {g} of the five, reaches {pct.fmt(1, '%')} of redistribution only's "
-            f"{_m(q)} at {gammas[0]} ({words}; paired difference {d.fmt(4)}); it recovers {share:.0%} (point "
-            f"estimate) of redistribution's gain over DDQN at {gammas[0]}. The best γ is picked on the same "
-            "seeds, which favours the explanation.",
+            f"DDQN's best discount, {g} of the five, differs from redistribution only at {gammas[0]} by "
+            f"{pct.fmt(1, '%')} in {_m(q)} ({words}; paired difference {d.fmt(4)}); it recovers {recovers} "
+            f"(point estimate) of redistribution's gain over DDQN at {gammas[0]}. The best γ is picked on "
+            "the same seeds, which favours the explanation.",
         )
 
     return _per_scenario(

@@ -33,8 +33,8 @@ METRICS = {
     "greedy_optimality": "greedy path / shortest path",
 }
 """The measures of every table, by per-training column, with the label tables and figures show."""
-HIGHER = {"success_steps": False, "greedy_optimality": False}
-"""Measures where lower is better (every other one: higher)."""
+SERIES_COLOURS = ("C1", "C2", "C4", "C5", "C6", "C8", "C9")
+"""A question's lines: never C0 or C3, the colours of the DDQN and AQRR lines here and in the main report."""
 
 
 @dataclass
@@ -45,6 +45,8 @@ class Sensitivity:
     cells: dict[tuple[str, str], pd.DataFrame]
     times: dict[tuple[str, str], float] = field(default_factory=dict)
     opt: Options = field(default_factory=Options)
+    eval_maps: int = 0
+    """Held-out maps each training of a map-drawing scenario was evaluated on."""
 
     def frame(self, q: Question, arm: Arm, scenario: str) -> pd.DataFrame:
         return self.cells[cell_of(q, arm, scenario)]
@@ -80,15 +82,18 @@ def per_training_greedy(eval_table: pd.DataFrame) -> pd.DataFrame:
     )
 
 
-def load_cell(path: Path, last: int) -> tuple[pd.DataFrame, float]:
+def load_cell(path: Path, last: int) -> tuple[pd.DataFrame, float, int]:
+    """(per-training frame, train + eval seconds, evaluation maps per training) of one finished cell."""
     d = RunDir(path)
     if not (path / MARKER).is_file():
         raise FileNotFoundError(f"no finished cell at {path} (no {MARKER}); run `make sensitivity`")
-    frame = per_training(d.read_episodes(), last)
+    frame, maps = per_training(d.read_episodes(), last), 0
     if d.has_eval():
-        frame = frame.join(per_training_greedy(d.read_eval()[0]))
+        table = d.read_eval()[0]
+        frame = frame.join(per_training_greedy(table))
+        maps = int(table.groupby("seed")["map_seed"].nunique().max())
     marker = json.loads((path / MARKER).read_text())
-    return frame, float(marker.get("train_s", np.nan)) + float(marker.get("eval_s", np.nan))
+    return frame, float(marker.get("train_s", np.nan)) + float(marker.get("eval_s", np.nan)), maps
 
 
 def load(runs: str | Path, opt: Options) -> Sensitivity:
@@ -100,7 +105,8 @@ def load(runs: str | Path, opt: Options) -> Sensitivity:
             for s in q.scenarios:
                 key = cell_of(q, a, s)
                 if key not in out.cells:
-                    out.cells[key], out.times[key] = load_cell(runs.joinpath(*key), opt.last)
+                    out.cells[key], out.times[key], maps = load_cell(runs.joinpath(*key), opt.last)
+                    out.eval_maps = max(out.eval_maps, maps)
     return out
 
 
@@ -172,7 +178,16 @@ def figure(sens: Sensitivity, q: Question):
             ests = [stats.mean_ci(sens.frame(q, a, s)[q.metric], **sens.opt.boot) for a in arms]
             y = np.array([e.value for e in ests])
             err = np.array([[e.value - e.low for e in ests], [e.high - e.value for e in ests]])
-            ax.errorbar(x, y, yerr=err, fmt="o-" if len(series) > 1 else "o", capsize=3, label=name, ms=4)
+            ax.errorbar(
+                x,
+                y,
+                yerr=err,
+                fmt="o-",
+                capsize=3,
+                label=name,
+                ms=4,
+                color=SERIES_COLOURS[i % len(SERIES_COLOURS)],
+            )
         ax.set_xticks(range(len(levels)), levels, rotation=20 if len(levels) > 4 else 0, fontsize=8)
         ax.set_title(f"{s} scenario", fontsize=9)
         ax.set_ylabel(METRICS[q.metric], fontsize=8)

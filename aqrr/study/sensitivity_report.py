@@ -54,6 +54,7 @@ def _sizes(sens: sensitivity.Sensitivity) -> dict:
         "seeds": _seeds(sens, REFERENCE),
         "blocked_seeds": _seeds(sens, "blocked"),
         "compute_min": float(np.nansum(list(sens.times.values()))) / 60,
+        "eval_maps": sens.eval_maps,
     }
 
 
