@@ -212,3 +212,15 @@ def test_every_answer_runs_and_every_table_and_figure_is_made():
     )
     assert answers.verdict(p) in answers.VERDICTS
     assert questions.question("horizon").metric == "average_reward_per_step"
+
+
+def test_a_row_is_compared_with_ddqn_at_the_same_swept_value_where_there_is_one():
+    eff = {("budget", "fixed-ddqn-budget=3x"): 0.9, ("budget", "fixed-aqrr-budget=3x"): 1.05}
+    eff[("selection", "fixed-prio_only-top_h=0.25")] = 1.2
+    sens = _sens(eff)
+    rows = sensitivity.table(sens, QUESTIONS["budget"]).set_index(["scenario", "series", "level"])
+    assert rows.loc[("fixed", "AQRR-DDQN", "300 episodes"), "vs_ddqn"] == pytest.approx(0.15, abs=0.003)
+    assert rows.loc[("fixed", "AQRR-DDQN", "100 episodes"), "vs_ddqn"] == pytest.approx(0.0, abs=0.003)
+    # selection trains no DDQN: its rows are compared with DDQN at the protocol
+    rows = sensitivity.table(sens, QUESTIONS["selection"]).set_index(["scenario", "level"])
+    assert rows.loc[("fixed", "h = 0.25"), "vs_ddqn"] == pytest.approx(0.2, abs=0.003)

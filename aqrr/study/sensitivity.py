@@ -113,13 +113,21 @@ def load(runs: str | Path, opt: Options) -> Sensitivity:
 # --- tables ------------------------------------------------------------------------------------------
 
 
+def baseline_of(sens: Sensitivity, q: Question, arm: Arm, scenario: str) -> pd.Series:
+    """What an arm is compared with: DDQN at the same swept value where the question trains DDQN there
+    (the horizon's γ, the budget, the shaping weight), else DDQN at the study's protocol."""
+    same = [a for a in q.arms if a.variant == variants.BASELINE and a.level == arm.level]
+    f = sens.frame(q, same[0], scenario) if same else sens.reference(scenario, variants.BASELINE)
+    return f[q.metric]
+
+
 def table(sens: Sensitivity, q: Question) -> pd.DataFrame:
     """One row per (scenario, arm): every measure's mean with its CI and n, and the paired difference of
-    the question's measure against DDQN at the study's protocol on the same scenario and seeds."""
+    the question's measure against DDQN (`baseline_of`) on the same scenario and seeds."""
     rows = []
     for s in q.scenarios:
-        base = sens.reference(s, variants.BASELINE)[q.metric]
         for a in q.arms:
+            base = baseline_of(sens, q, a, s)
             f = sens.frame(q, a, s)
             row = {"scenario": s, "series": a.series, "level": a.level, "cell": "/".join(cell_of(q, a, s))}
             row["trainings"] = len(f)
