@@ -14,7 +14,7 @@ import yaml
 from aqrr.commands.sweep_spec import load_spec
 from aqrr.errors import ConfigError
 from aqrr.learning import variants
-from aqrr.study import answers, paired, questions, sensitivity
+from aqrr.study import answers, paired, questions, sensitivity, sensitivity_report
 from aqrr.study.questions import QUESTIONS, REFERENCE, cell_of, spec, sweeps
 from aqrr.study.tables import Options
 
@@ -141,7 +141,8 @@ def _sens(effects: dict[tuple[str, str], float], default: float = 1.0) -> sensit
             for s in q.scenarios:
                 key = cell_of(q, a, s)
                 cells[key] = _frame(effects.get(key, default), rng)
-    return sensitivity.Sensitivity(cells, {k: 1.0 for k in cells}, Options(n_resamples=400))
+    times = {k: {"cell_s": 60.0, "started": 0.0, "finished": 30.0 * (i + 1)} for i, k in enumerate(cells)}
+    return sensitivity.Sensitivity(cells, times, Options(n_resamples=400))
 
 
 def test_horizon_a_longer_gamma_that_matches_redistribution_is_no_difference_or_supported():
@@ -224,3 +225,13 @@ def test_a_row_is_compared_with_ddqn_at_the_same_swept_value_where_there_is_one(
     # selection trains no DDQN: its rows are compared with DDQN at the protocol
     rows = sensitivity.table(sens, QUESTIONS["selection"]).set_index(["scenario", "level"])
     assert rows.loc[("fixed", "h = 0.25"), "vs_ddqn"] == pytest.approx(0.2, abs=0.003)
+
+
+def test_timing_sums_cells_and_spans_each_sweep():
+    sens = _sens({})
+    rows = {r["sweep"]: r for r in sensitivity_report.timing(sens)}
+    n_ref = sum(1 for k in sens.cells if k[0] == REFERENCE)
+    assert rows[REFERENCE]["cells"] == n_ref and rows[REFERENCE]["cell_min"] == pytest.approx(n_ref)
+    last = max(30.0 * (i + 1) for i, k in enumerate(sens.cells) if k[0] == REFERENCE)
+    assert rows[REFERENCE]["wall_min"] == pytest.approx(last / 60)  # every cell started at 0
+    assert rows["all"]["cells"] == len(sens.cells)

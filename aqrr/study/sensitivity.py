@@ -39,11 +39,11 @@ SERIES_COLOURS = ("C1", "C2", "C4", "C5", "C6", "C8", "C9")
 
 @dataclass
 class Sensitivity:
-    """The loaded cells: a per-training frame (one row per seed) by (sweep, cell name), and the cells'
-    compute times from their completion markers."""
+    """The loaded cells: a per-training frame (one row per seed) by (sweep, cell name), and each cell's
+    timing from its completion marker (cell_s: train + eval seconds; started, finished: epoch seconds)."""
 
     cells: dict[tuple[str, str], pd.DataFrame]
-    times: dict[tuple[str, str], float] = field(default_factory=dict)
+    times: dict[tuple[str, str], dict] = field(default_factory=dict)
     opt: Options = field(default_factory=Options)
     eval_maps: int = 0
     """Held-out maps each training of a map-drawing scenario was evaluated on."""
@@ -82,8 +82,8 @@ def per_training_greedy(eval_table: pd.DataFrame) -> pd.DataFrame:
     )
 
 
-def load_cell(path: Path, last: int) -> tuple[pd.DataFrame, float, int]:
-    """(per-training frame, train + eval seconds, evaluation maps per training) of one finished cell."""
+def load_cell(path: Path, last: int) -> tuple[pd.DataFrame, dict, int]:
+    """(per-training frame, timing, evaluation maps per training) of one finished cell."""
     d = RunDir(path)
     if not (path / MARKER).is_file():
         raise FileNotFoundError(f"no finished cell at {path} (no {MARKER}); run `make sensitivity`")
@@ -92,8 +92,13 @@ def load_cell(path: Path, last: int) -> tuple[pd.DataFrame, float, int]:
         table = d.read_eval()[0]
         frame = frame.join(per_training_greedy(table))
         maps = int(table.groupby("seed")["map_seed"].nunique().max())
-    marker = json.loads((path / MARKER).read_text())
-    return frame, float(marker.get("train_s", np.nan)) + float(marker.get("eval_s", np.nan)), maps
+    m = json.loads((path / MARKER).read_text())
+    timing = {
+        "cell_s": float(m.get("train_s", np.nan)) + float(m.get("eval_s", np.nan)),
+        "started": float(m.get("started_at", np.nan)),
+        "finished": float(m.get("finished_at", np.nan)),
+    }
+    return frame, timing, maps
 
 
 def load(runs: str | Path, opt: Options) -> Sensitivity:

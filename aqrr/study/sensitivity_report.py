@@ -47,13 +47,26 @@ def _seeds(sens: sensitivity.Sensitivity, sweep: str) -> int:
     return max((len(f) for (sw, _), f in sens.cells.items() if sw == sweep), default=0)
 
 
+def timing(sens: sensitivity.Sensitivity) -> list[dict]:
+    """Per sweep: its cells, their summed cell minutes, and its wall minutes from the first cell's start to
+    the last one's finish (what the sweep took, but for starting Ray); then the total."""
+    rows = []
+    for sw in sweeps():
+        t = [v for k, v in sens.times.items() if k[0] == sw]
+        cell = sum(v["cell_s"] for v in t) / 60
+        wall = (max(v["finished"] for v in t) - min(v["started"] for v in t)) / 60 if t else np.nan
+        rows.append({"sweep": sw, "cells": len(t), "cell_min": cell, "wall_min": wall})
+    total = {k: float(np.nansum([r[k] for r in rows])) for k in ("cells", "cell_min", "wall_min")}
+    return rows + [{"sweep": "all", **total, "cells": int(total["cells"])}]
+
+
 def _sizes(sens: sensitivity.Sensitivity) -> dict:
     return {
         "cells": len(sens.cells),
         "per_sweep": {sw: sum(1 for k in sens.cells if k[0] == sw) for sw in sweeps()},
         "seeds": _seeds(sens, REFERENCE),
         "blocked_seeds": _seeds(sens, "blocked"),
-        "compute_min": float(np.nansum(list(sens.times.values()))) / 60,
+        "timing": timing(sens),
         "eval_maps": sens.eval_maps,
     }
 
