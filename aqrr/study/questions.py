@@ -1,8 +1,9 @@
-"""The sensitivity study's questions, declared once (docs/sensitivity.md).
+"""The sensitivity study's questions, declared once (docs/study.md, "The sensitivity study").
 
 Each question tests one explanation of AQRR's gain by training *arms*: a variant, config fields over its
-preset, and a training budget. An arm with no fields set is a *reference* arm: the variant at the study's
-protocol, trained once in the `reference` sweep and shared by every question that shows it. The pipeline
+preset, and a training budget. An arm of the fixed and random scenarios with nothing changed is a
+*reference* arm: the variant at the study's protocol, trained once in the `reference` sweep and shared by
+every question that shows it (`is_reference`). The pipeline
 writes each sweep's SPEC from here (``python -m aqrr.study.questions SWEEP``), `aqrr sweep` runs it,
 and `aqrr.study.sensitivity` reads the cells back through the same declarations, so a cell's name, its
 directory and its place in a figure cannot disagree.
