@@ -334,6 +334,30 @@ def test_next_step_autoreset_ignores_the_action():
     np.testing.assert_array_equal(obs, o1[0])
 
 
+def test_a_sub_env_that_skips_its_autoreset_draws_no_map_and_changes_no_other():
+    """Evaluation skips the autoreset of sub-envs that ended: they keep their map, and the others step as if
+    nothing had been skipped."""
+    actions = np.random.default_rng(0).integers(0, 5, (300, 3))
+    runs = []
+    for skip in (False, True):
+        env = E.PathPlanningVectorEnv(num_envs=3, scenario="random", max_episode_steps=40)
+        env.reset(seed=5)
+        first, end, obs_log = env.map_seeds, np.full(3, -1), []
+        for t, a in enumerate(actions):
+            obs, _, term, trunc, _ = env.step(a)
+            obs_log.append(obs)
+            end[(end < 0) & (term | trunc)] = t
+            if skip:
+                env.skip_autoreset(end >= 0)
+        runs.append((np.array(obs_log), first, env.map_seeds, end))
+    (o_plain, first, maps_plain, end), (o_skip, first_skip, maps_skip, end_skip) = runs
+    assert (end >= 0).all() and np.array_equal(end, end_skip) and np.array_equal(first, first_skip)
+    assert np.array_equal(maps_skip, first)  # no new map was drawn
+    assert not np.array_equal(maps_plain, first)  # without the skip, each ended sub-env drew one
+    for i in range(3):  # a sub-env's first episode is the same whether it, or any other, skipped
+        np.testing.assert_array_equal(o_plain[: end[i] + 1, i], o_skip[: end[i] + 1, i])
+
+
 def test_truncation_agrees_between_timelimit_and_vector_env():
     # Circling on the spot never ends an episode, so only the step limit does.
     single = gym.make("aqrr/PathPlanning-v0", scenario="fixed", collision_terminates=False)

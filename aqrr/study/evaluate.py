@@ -87,6 +87,8 @@ def evaluate(
         result["collision"][done] = np.asarray(info["collision"])[done]
         result["truncated"][done] = (truncated & ~terminated)[done]
         running &= ~done
+        # What a finished sub-env does next is never read, and its reset would draw a map.
+        env.skip_autoreset(~running)
     track = np.stack(track, axis=1)  # [E*M, T+1, 2]
     paths = [track[i, : result["steps"][i] + 1] for i in range(E * M)]
     path_length = np.array([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in paths])

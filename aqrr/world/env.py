@@ -194,6 +194,12 @@ class PathPlanningVectorEnv(VectorEnv):
     def step(self, actions):
         return self._core.step(actions)
 
+    def skip_autoreset(self, mask) -> None:
+        """Sub-envs in ``mask`` that just ended are not reset by the next step: they go on from where they
+        ended, outside any episode. For evaluation, where only a sub-env's first episode counts and each
+        reset would draw a new map for nothing (a blocked map takes ~16 ms)."""
+        self._core.needs_reset &= ~np.asarray(mask, dtype=bool)
+
     def state_dict(self) -> dict:
         """Everything a step depends on, as arrays and plain values (for checkpoints that load as data)."""
         return self._core.state_dict()
