@@ -6,6 +6,7 @@ Ray binds to the machine's own address unless it runs in a network namespace wit
 Ray test runs its driver inside the namespace of one session-wide cluster (tests/sweep_cluster.py, started
 under `unshare -n`), through `nsenter --net`. Both need root, as CI has."""
 
+import contextlib
 import json
 import os
 import select
@@ -443,10 +444,6 @@ def _title(p: psutil.Process) -> str:
         return ""
 
 
-def _titles() -> list[str]:
-    return [_title(p) for p in psutil.process_iter()]
-
-
 @RAY
 def test_a_sweep_killed_and_rerun_ends_as_an_uninterrupted_one(cluster, reference, tmp_path):
     """The local Ray (no --address), cells in another order than the two-node sweep's: SIGKILL the driver
@@ -460,19 +457,21 @@ def test_a_sweep_killed_and_rerun_ends_as_an_uninterrupted_one(cluster, referenc
             return bool(done) and any((d / "checkpoint.pt").exists() and d not in done for d in out.glob("*"))
 
         wait_for(done_and_cut, proc, "one cell done and another checkpointed")
+        # Its own workers only: another sweep on the machine (a study run beside the tests) is not ours.
+        mine = psutil.Process(proc.pid).children(recursive=True)
+        workers = [p for p in mine if _title(p).startswith("ray::aqrr-cell:")]
+        assert workers, "the sweep's cell workers are not among its descendants"
         proc.send_signal(signal.SIGKILL)
         # Its local Ray dies with it, but a cell's worker can take seconds to notice and may finish its cell
         # meanwhile, leaving nothing to resume: kill the cells' workers at once too, as a crash of the
         # machine would.
-        for worker in psutil.process_iter():
-            if _title(worker).startswith("ray::aqrr-cell:"):
+        for worker in workers:
+            with contextlib.suppress(psutil.Error):
                 worker.send_signal(signal.SIGKILL)
         proc.wait(timeout=60)
         # Wait until every worker is gone, so that the rerun's are the only ones writing.
-        wait_gone = time.monotonic() + 60
-        while any(n.startswith("ray::aqrr-cell:") for n in _titles()):
-            assert time.monotonic() < wait_gone, "the killed sweep's worker outlived it by 60 s"
-            time.sleep(0.1)
+        _, alive = psutil.wait_procs(workers, timeout=60)
+        assert not alive, "the killed sweep's worker outlived it by 60 s"
     finally:
         proc.kill()
     cut = {d.name for d in out.glob("*") if (d / "checkpoint.pt").exists() and not (d / MARKER).exists()}

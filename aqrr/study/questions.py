@@ -153,7 +153,8 @@ QUESTIONS: dict[str, Question] = {
         Question(
             "budget",
             "Budget: 300 episodes instead of 100",
-            "100 episodes favour whatever learns fastest: with three times the episodes DDQN closes the gap",
+            "100 episodes favour whatever learns fastest: with three times the episodes AQRR's lead over "
+            "DDQN shrinks",
             tuple(
                 arm
                 for v, label in (

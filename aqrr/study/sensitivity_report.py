@@ -37,8 +37,10 @@ def _closing_rows(found: dict[str, answers.Answer], survive: dict) -> list[dict]
         for s in q.scenarios:
             held = survive.get((name, s)) or a.verdicts[s] in ("no difference", "not testable here")
             cells.append(f"{a.verdicts[s]} ({s}{'' if held else ', not after Holm'})")
+        evidence = "; ".join(f"{s}: {a.pairs[s].fmt(4)}" for s in q.scenarios)
         rows.append(
-            {"question": name, "explanation": q.explanation, "test": a.test, "verdicts": "; ".join(cells)}
+            {"question": name, "explanation": q.explanation, "test": a.test}
+            | {"evidence": evidence, "verdicts": "; ".join(cells)}
         )
     return rows
 
