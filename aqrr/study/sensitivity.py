@@ -176,6 +176,9 @@ def figure(sens: Sensitivity, q: Question):
 
     levels = list(dict.fromkeys(a.level for a in q.arms))
     series = list(dict.fromkeys(a.series for a in q.arms))
+    # Lines only where every series sweeps the same values (γ, budget, shaping weight): elsewhere the x
+    # ticks are categories, and a line between them would suggest an order.
+    ordered = len(series) > 1 and len({tuple(a.level for a in q.arms if a.series == n) for n in series}) == 1
     fig, axes = plt.subplots(
         1, len(q.scenarios), figsize=(max(5.0, 1.1 * len(levels)) * len(q.scenarios), 3.8)
     )
@@ -195,7 +198,7 @@ def figure(sens: Sensitivity, q: Question):
                 x,
                 y,
                 yerr=err,
-                fmt="o-",
+                fmt="o-" if ordered else "o",
                 capsize=3,
                 label=name,
                 ms=4,
