@@ -479,7 +479,8 @@ def test_a_sweep_killed_and_rerun_ends_as_an_uninterrupted_one(cluster, referenc
     rerun = cluster.sweep(spec, out, local=True)
     assert rerun.returncode == 0, rerun.stderr
     status = statuses(rerun.stdout)
-    assert {"skipped", "resumed"} <= set(status.values())
-    assert all(status[name] in ("resumed", "evaluated") for name in cut)  # evaluated: killed after training
+    assert "skipped" in status.values()  # the cell that was done
+    # The cut cell goes on from its checkpoint, or only evaluates where the kill came after its training.
+    assert all(status[name] in ("resumed", "evaluated") for name in cut)
     for cell in (A, LONG, B):
         assert_same_cell(out / cell["name"], reference(cell))
