@@ -116,7 +116,7 @@ stages:
       name: ${sensitivity.sweeps}
     cmd: >-
       python -m aqrr.study.questions ${item.name} --out runs/sensitivity/${item.name}.yaml &&
-      TQDM_MININTERVAL=10 aqrr sweep runs/sensitivity/${item.name}.yaml --out runs/sensitivity/${item.name}
+      aqrr sweep runs/sensitivity/${item.name}.yaml --out runs/sensitivity/${item.name}
     deps:
       - aqrr/__init__.py
       - aqrr/errors.py

@@ -1,4 +1,4 @@
-"""The sensitivity study's questions, declared once (docs/study.md, "The sensitivity study").
+"""The sensitivity study's questions, declared once (docs/sensitivity.md).
 
 Each question tests one explanation of AQRR's gain by training *arms*: a variant, config fields over its
 preset, and a training budget. An arm of the fixed and random scenarios with nothing changed is a
