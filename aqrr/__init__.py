@@ -19,7 +19,7 @@ import os as _os
 # reads this at its first matmul, so it must be set before one runs; a value the user set is kept.
 _os.environ.setdefault("MKL_CBWR", "AVX2")
 
-from aqrr.world.env import register_envs as _register_envs  # noqa: E402
+from aqrr.world import register_envs as _register_envs  # noqa: E402
 
 _register_envs()
 

@@ -10,7 +10,7 @@ from gymnasium.utils.env_checker import check_env
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import aqrr  # noqa: F401  (registers the env)
+import aqrr.world  # importing aqrr registers the env
 from aqrr.world import env as E
 from aqrr.world import geometry as g
 from aqrr.world.maps import MAX_OBSTACLES, ROBOT_RADIUS, Map
@@ -64,9 +64,9 @@ def test_make_and_make_vec():
 
 
 def test_register_is_idempotent():
-    E.register_envs()
-    E.register_envs()
-    assert gym.spec(E.ENV_ID).vector_entry_point == "aqrr.world.env:PathPlanningVectorEnv"
+    aqrr.world.register_envs()
+    aqrr.world.register_envs()
+    assert gym.spec(aqrr.world.ENV_ID).vector_entry_point == "aqrr.world.env:PathPlanningVectorEnv"
 
 
 def test_bad_arguments():

@@ -28,6 +28,7 @@ import yaml
 
 from aqrr.commands.cli import main
 from aqrr.commands.sweep import MARKER, cell_state, run_cell
+from aqrr.commands.sweep_bench import idle_times
 from aqrr.commands.sweep_spec import load_spec, parse_spec
 from aqrr.learning import loop
 from aqrr.learning.loop import StoppedEarly, train
@@ -201,6 +202,14 @@ def test_dry_run_prints_the_grid_expanded_and_runs_nothing(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+def test_the_benchmarks_ray_overhead_is_the_busiest_nodes_idle_time():
+    def cell(node, own_s):
+        return {"node": node, "import_s": 0.5, "train_s": own_s - 1.0, "eval_s": 0.5}
+
+    idle = idle_times(10.0, [cell("a", 4.0), cell("a", 5.0), cell("b", 6.0)], nodes=3)
+    assert sorted(idle) == [1.0, 4.0, 10.0]  # the third node ran nothing
+
+
 def test_load_spec_reads_a_file(tmp_path):
     cells = load_spec(write_spec(tmp_path / "spec.yaml", [A, B], GRID))
     assert [c.name for c in cells] == [A["name"], B["name"], C["name"]]
@@ -366,7 +375,8 @@ def test_on_two_nodes_each_cell_is_what_aqrr_train_and_evaluate_give_alone(two_n
     for cell in (A, B, C):
         assert_same_cell(out / cell["name"], reference(cell))
     assert len({marker(out / c["name"])["node"] for c in (A, B, C)}) == 2  # both nodes worked
-    assert not (out / ".sweep-token").exists()
+    assert {row[1] for row in summary(run.stdout).values()} == {"1"}  # tries: each started once
+    assert not (out / ".sweep-token").exists() and not (out / ".sweep-starts").exists()
 
 
 @RAY

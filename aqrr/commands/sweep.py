@@ -35,6 +35,10 @@ MARKER = "sweep.json"
 ERROR_FILE = "sweep-error.txt"
 TOKEN = ".sweep-token"
 """DIR's file naming this sweep: a task that does not see it runs on a node that does not share DIR."""
+STARTS = ".sweep-starts"
+"""DIR's folder where each start of a cell's task (a retry starts it again) leaves an empty file: the bar's
+`running` and the table's `tries`. Ray tells a driver when a task ends but not when it starts; a file on the
+DIR every node shares costs nothing, where an actor would cost a worker process."""
 STATUS = {"fresh": "ran", "resume": "resumed", "evaluate": "evaluated"}
 
 
@@ -152,31 +156,17 @@ def run_cell(cell: Cell, cell_dir: str | Path, threads: int | None = None, extra
 # --- Ray -------------------------------------------------------------------------------------------------
 
 
-class _Tracker:
-    """How often each cell's task has started (a retry starts it again): the bar's `running` and the table's
-    `tries`. An actor, since Ray tells a driver when a task ends but not when it starts."""
-
-    def __init__(self):
-        self.counts: dict[str, int] = {}
-
-    def start(self, name: str) -> None:
-        self.counts[name] = self.counts.get(name, 0) + 1
-
-    def get(self) -> dict[str, int]:
-        return self.counts
-
-
-def _cell_task(cell: Cell, cell_dir: str, token: str, threads: int, tracker) -> dict:
+def _cell_task(cell: Cell, cell_dir: str, token: str, threads: int) -> dict:
     """A cell as a Ray task, on whichever node Ray picks."""
     import ray
 
-    tracker.start.remote(cell.name)
-    mark = Path(cell_dir).parent / TOKEN
-    if _read_text(mark) != token:
+    out = Path(cell_dir).parent
+    if _read_text(out / TOKEN) != token:
         raise ConfigError(
-            f"{mark.parent} is not this sweep's directory on node {socket.gethostname()}: on a cluster, "
+            f"{out} is not this sweep's directory on node {socket.gethostname()}: on a cluster, "
             "--out must be on a filesystem every node shares, at the same path"
         )
+    (out / STARTS / f"{cell.name}@{uuid.uuid4().hex}").touch()
     return run_cell(
         cell, cell_dir, threads=threads, extra={"node": ray.get_runtime_context().get_node_id()[:8]}
     )
@@ -276,8 +266,9 @@ def dispatch(ray, cells: list[Cell], out: Path, cpus: int, retries: int, quiet: 
     from tqdm import tqdm
 
     token = uuid.uuid4().hex
+    shutil.rmtree(out / STARTS, ignore_errors=True)  # a killed sweep's
+    (out / STARTS).mkdir()
     _rd().atomic_write(out / TOKEN, lambda p: p.write_text(token))
-    tracker = ray.remote(num_cpus=0)(_Tracker).remote()
     task = ray.remote(_cell_task)
     refs = {}
     for cell in cells:
@@ -288,7 +279,7 @@ def dispatch(ray, cells: list[Cell], out: Path, cpus: int, retries: int, quiet: 
             max_retries=retries,
             retry_exceptions=False,
         )
-        refs[task.options(**options).remote(cell, str(out / cell.name), token, cpus, tracker)] = cell
+        refs[task.options(**options).remote(cell, str(out / cell.name), token, cpus)] = cell
     res.times["submitted"] = time.time()
     skipped = len(res.records)
     bar = tqdm(
@@ -300,7 +291,6 @@ def dispatch(ray, cells: list[Cell], out: Path, cpus: int, retries: int, quiet: 
         file=sys.stderr,
         dynamic_ncols=True,
     )
-    poll = _Poll(ray, tracker)
     try:
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1, timeout=1.0)
@@ -313,35 +303,30 @@ def dispatch(ray, cells: list[Cell], out: Path, cpus: int, retries: int, quiet: 
                     line = f"aqrr sweep: cell {cell.name} failed: {res.records[cell.name]['error']}"
                     bar.write(line, file=sys.stderr)
                 bar.update(1)
-            started = poll()
+            started = starts(out)
             failed = sum(r["status"] == "failed" for r in res.records.values())
             running = sum(c.name in started for c in refs.values())
             bar.set_postfix(done=len(res.records) - failed, running=running, failed=failed)
         res.times["collected"] = time.time()
-        for name, count in poll(wait=10).items():
+        for name, count in starts(out).items():
             res.records.get(name, {})["tries"] = count
     finally:
         bar.close()
         (out / TOKEN).unlink(missing_ok=True)
+        shutil.rmtree(out / STARTS, ignore_errors=True)
 
 
-class _Poll:
-    """The tracker's counts without blocking the loop: one request in flight, its answer taken when ready.
-    Progress is best effort: a lost tracker must not fail the sweep."""
-
-    def __init__(self, ray, tracker):
-        self.ray, self.tracker = ray, tracker
-        self.counts: dict[str, int] = {}
-        self.pending = tracker.get.remote()
-
-    def __call__(self, wait: float = 0) -> dict[str, int]:
-        try:
-            if self.ray.wait([self.pending], timeout=wait)[0]:
-                self.counts = self.ray.get(self.pending)
-                self.pending = self.tracker.get.remote()
-        except Exception:
-            pass
-        return self.counts
+def starts(out: Path) -> dict[str, int]:
+    """How often each cell's task has started, from DIR/.sweep-starts."""
+    counts: dict[str, int] = {}
+    try:
+        names = os.listdir(out / STARTS)
+    except OSError:
+        return counts
+    for entry in names:
+        name = entry.rpartition("@")[0]
+        counts[name] = counts.get(name, 0) + 1
+    return counts
 
 
 def _failed(cell: Cell, out: Path, err: BaseException, retries: int) -> dict:

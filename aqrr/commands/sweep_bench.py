@@ -6,10 +6,11 @@ loopback-only network namespace:
     unshare -n sh -c 'ip link set lo up; .venv/bin/python -m aqrr.commands.sweep_bench [--json]'
 
 A cell's own time is what its task spends in our code: importing torch and the learner (a worker's first
-cell only), training and evaluating. Ray's overhead is the rest of the sweep's wall time W with P nodes,
-W - (sum of the cells' own times) / P: connecting, scheduling, starting worker processes, moving results,
-disconnecting, and cells that do not pack evenly onto the nodes. W is timed in a process that has imported
-aqrr already; the cluster's own start is timed apart (on a real cluster the nodes are up before a sweep).
+cell only), training and evaluating. A node's idle time is the sweep's wall time W less its cells' own
+times. Ray's overhead is the least idle time of any node, the busiest node's: connecting, scheduling,
+starting its worker process, moving results, disconnecting. The mean idle time beyond it is packing: cells
+of unequal times that do not fill the nodes evenly. W is timed in a process that has imported aqrr already;
+the cluster's own start is timed apart (on a real cluster the nodes are up before a sweep).
 """
 
 from __future__ import annotations
@@ -46,6 +47,19 @@ def bench_cells(
     return parse_spec({"cells": cells}, "bench")
 
 
+def own_s(marker: dict) -> float:
+    """A cell's own time, from its marker."""
+    return marker["import_s"] + marker["train_s"] + marker["eval_s"]
+
+
+def idle_times(wall_s: float, markers: list[dict], nodes: int) -> list[float]:
+    """Each node's time outside its cells' own in a sweep of `wall_s` (a node no cell ran on: all of it)."""
+    busy: dict[str, float] = {}
+    for m in markers:
+        busy[m["node"]] = busy.get(m["node"], 0.0) + own_s(m)
+    return [wall_s - b for b in busy.values()] + [wall_s] * (nodes - len(busy))
+
+
 def run_once(cells: list[Cell], nodes: int, root: Path) -> dict:
     """One sweep of `cells` on a fresh cluster of `nodes` nodes with one CPU each."""
     tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # short: Ray's socket paths stay < 108 chars
@@ -68,8 +82,8 @@ def run_once(cells: list[Cell], nodes: int, root: Path) -> dict:
     if res.code != 0:
         raise RuntimeError(f"the {nodes}-node sweep failed: {res.records}")
     records = list(res.records.values())
-    own = [r["import_s"] + r["train_s"] + r["eval_s"] for r in records]
-    overhead = res.wall_s - sum(own) / nodes
+    own = [own_s(r) for r in records]
+    idle = idle_times(res.wall_s, records, nodes)
     shutil.rmtree(out, ignore_errors=True)
     t = res.times
     return {
@@ -86,8 +100,9 @@ def run_once(cells: list[Cell], nodes: int, root: Path) -> dict:
         "cell_own_s": own,
         "imports_s": sum(r["import_s"] for r in records),
         "nodes_used": len({r["node"] for r in records}),
-        "ray_overhead_s": overhead,
-        "ray_overhead_share": overhead / res.wall_s,
+        "ray_overhead_s": min(idle),
+        "ray_overhead_share": min(idle) / res.wall_s,
+        "packing_s": sum(idle) / nodes - min(idle),
     }
 
 
@@ -135,14 +150,14 @@ def report(result: dict) -> str:
         f"{s['cells']} cells of {s['seeds']} seeds x {s['episodes']} episodes ({s['variant']} on "
         f"{s['scenario']}, {s['maps']} evaluation maps) on {m['cpu']}, {m['cores']} cores",
         f"load average {m['load_before'][0]:.2f} before, {m['load_after'][0]:.2f} after",
-        "nodes  cluster start s  sweep s  cells/hour  cells' own s  Ray overhead s  share",
+        "nodes  cluster start s  sweep s  cells/hour  cells' own s  Ray overhead s  share  packing s",
     ]
     for n, med in result["median"].items():
         own = statistics.median(sum(r["cell_own_s"]) for r in result["runs"][n])
         lines.append(
             f"{n:<5}  {med['cluster_start_s']:>15.1f}  {med['sweep_wall_s']:>7.1f}  "
             f"{med['cells_per_hour']:>10.0f}  {own:>12.1f}  {med['ray_overhead_s']:>14.1f}  "
-            f"{med['ray_overhead_share']:>5.1%}"
+            f"{med['ray_overhead_share']:>5.1%}  {med['packing_s']:>9.1f}"
         )
     for n, runs in result["runs"].items():
         parts = ", ".join(f"{k} {v:.1f} s" for k, v in runs[0]["parts_s"].items())

@@ -51,8 +51,6 @@ from aqrr.world.dynamics import (  # noqa: F401  (the task's constants, re-expor
 from aqrr.world.maps import ROBOT_RADIUS
 from aqrr.world.scenarios import scenario as get_scenario
 
-ENV_ID = "aqrr/PathPlanning-v0"
-
 
 def _check_kwargs(scenario, max_episode_steps, render_mode, modes):
     get_scenario(scenario)  # an unknown name raises the one-line error
@@ -245,15 +243,3 @@ class PathPlanningVectorEnv(VectorEnv):
     @property
     def map_seeds(self) -> np.ndarray:
         return self._core.map_seeds.copy()
-
-
-def register_envs() -> None:
-    """Register ENV_ID (single and vector entry points); safe to call more than once."""
-    if ENV_ID in gymnasium.registry:
-        return
-    gymnasium.register(
-        id=ENV_ID,
-        entry_point="aqrr.world.env:PathPlanningEnv",
-        vector_entry_point="aqrr.world.env:PathPlanningVectorEnv",
-        max_episode_steps=1000,
-    )
