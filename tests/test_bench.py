@@ -62,7 +62,7 @@ def test_cache_rows_counted_per_stored_transition_and_snapshot_refresh():
 @pytest.mark.parametrize("name", sorted(PRESETS))
 def test_gradient_step_timing_runs_every_preset(name):
     # A smoke check (a rate is never asserted): the fixed batch must carry what each selection's learn reads,
-    # e.g. the classified pools' routing; ecms_ddqn once failed here for want of it.
+    # e.g. the classified pools' routing.
     rate, cache_rows = gradient_step_rate(name, E=2, steps=1)
     assert math.isfinite(rate) and cache_rows == 0  # 8 steps, no sync yet
 

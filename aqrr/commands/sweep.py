@@ -290,6 +290,7 @@ def dispatch(ray, cells: list[Cell], out: Path, cpus: int, retries: int, quiet: 
         disable=quiet,
         file=sys.stderr,
         dynamic_ncols=True,
+        miniters=0,  # with update(0) below: a redraw at most every mininterval (TQDM_MININTERVAL in a log)
     )
     try:
         while refs:
@@ -306,7 +307,8 @@ def dispatch(ray, cells: list[Cell], out: Path, cpus: int, retries: int, quiet: 
             started = starts(out)
             failed = sum(r["status"] == "failed" for r in res.records.values())
             running = sum(c.name in started for c in refs.values())
-            bar.set_postfix(done=len(res.records) - failed, running=running, failed=failed)
+            bar.set_postfix(done=len(res.records) - failed, running=running, failed=failed, refresh=False)
+            bar.update(0)
         res.times["collected"] = time.time()
         for name, count in starts(out).items():
             res.records.get(name, {})["tries"] = count
