@@ -70,6 +70,9 @@ def _ref(series: str, level: str, variant: str) -> Arm:
 
 
 GAMMAS = (0.6, 0.75, 0.84, 0.9, 0.95)
+HEADLINE = (("ddqn", "DDQN"), ("redist_only", "redistribution only"), ("aqrr", "AQRR-DDQN"))
+"""The series of the questions that ask whether AQRR's lead over DDQN moves: the baseline, the part that
+carries the gain, the whole."""
 
 QUESTIONS: dict[str, Question] = {
     q.name: q
@@ -157,11 +160,7 @@ QUESTIONS: dict[str, Question] = {
             "DDQN shrinks",
             tuple(
                 arm
-                for v, label in (
-                    ("ddqn", "DDQN"),
-                    ("redist_only", "redistribution only"),
-                    ("aqrr", "AQRR-DDQN"),
-                )
+                for v, label in HEADLINE
                 for arm in (_ref(label, "100 episodes", v), Arm(label, "300 episodes", v, budget=3))
             ),
         ),
@@ -172,11 +171,7 @@ QUESTIONS: dict[str, Question] = {
             "(progress_scale = 1) its lead over DDQN shrinks",
             tuple(
                 arm
-                for v, label in (
-                    ("ddqn", "DDQN"),
-                    ("redist_only", "redistribution only"),
-                    ("aqrr", "AQRR-DDQN"),
-                )
+                for v, label in HEADLINE
                 for arm in (
                     _ref(label, "progress_scale = 10", v),
                     Arm(label, "progress_scale = 1", v, {"progress_scale": 1.0}),
