@@ -9,14 +9,17 @@ A cell's own time is what its task spends in our code: importing torch and the l
 cell only), training and evaluating. A node's idle time is the sweep's wall time W less its cells' own
 times. Ray's overhead is the least idle time of any node, the busiest node's: connecting, scheduling,
 starting its worker process, moving results, disconnecting. The mean idle time beyond it is packing: cells
-of unequal times that do not fill the nodes evenly. W is timed in a process that has imported aqrr already;
-the cluster's own start is timed apart (on a real cluster the nodes are up before a sweep).
+of unequal times that do not fill the nodes evenly. Ray's floor is what a driver with one task that returns
+at once costs on the same cluster: the least overhead any sweep can have. W is timed in a process that has
+imported aqrr already; the cluster's own start is timed apart (on a real cluster the nodes are up before a
+sweep).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import shutil
 import statistics
@@ -60,6 +63,24 @@ def idle_times(wall_s: float, markers: list[dict], nodes: int) -> list[float]:
     return [wall_s - b for b in busy.values()] + [wall_s] * (nodes - len(busy))
 
 
+def ray_floor(address: str) -> float:
+    """The least any sweep pays Ray, timed on the same cluster after the sweep: a driver connecting, one task
+    that returns at once (a worker process started for it, as for every new driver), its result back,
+    disconnecting. The task is a closure, sent by value, so its worker imports nothing of aqrr."""
+    import ray
+
+    def noop() -> None:
+        return None
+
+    t0 = time.perf_counter()
+    ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
+    try:
+        ray.get(ray.remote(num_cpus=1)(noop).remote())
+    finally:
+        ray.shutdown()
+    return time.perf_counter() - t0
+
+
 def run_once(cells: list[Cell], nodes: int, root: Path) -> dict:
     """One sweep of `cells` on a fresh cluster of `nodes` nodes with one CPU each."""
     tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # short: Ray's socket paths stay < 108 chars
@@ -76,6 +97,7 @@ def run_once(cells: list[Cell], nodes: int, root: Path) -> dict:
     out = root / f"{nodes}-node"
     try:
         res = run_sweep(cells, out, address=cluster.address, quiet=True)
+        floor_s = ray_floor(cluster.address)
     finally:
         cluster.shutdown()
         shutil.rmtree(tmp, ignore_errors=True)
@@ -103,6 +125,7 @@ def run_once(cells: list[Cell], nodes: int, root: Path) -> dict:
         "ray_overhead_s": min(idle),
         "ray_overhead_share": min(idle) / res.wall_s,
         "packing_s": sum(idle) / nodes - min(idle),
+        "ray_floor_s": floor_s,
     }
 
 
@@ -150,14 +173,15 @@ def report(result: dict) -> str:
         f"{s['cells']} cells of {s['seeds']} seeds x {s['episodes']} episodes ({s['variant']} on "
         f"{s['scenario']}, {s['maps']} evaluation maps) on {m['cpu']}, {m['cores']} cores",
         f"load average {m['load_before'][0]:.2f} before, {m['load_after'][0]:.2f} after",
-        "nodes  cluster start s  sweep s  cells/hour  cells' own s  Ray overhead s  share  packing s",
+        "nodes  cluster start s  sweep s  cells/hour  cells' own s  Ray overhead s  share  packing s  "
+        "floor s",
     ]
     for n, med in result["median"].items():
         own = statistics.median(sum(r["cell_own_s"]) for r in result["runs"][n])
         lines.append(
             f"{n:<5}  {med['cluster_start_s']:>15.1f}  {med['sweep_wall_s']:>7.1f}  "
             f"{med['cells_per_hour']:>10.0f}  {own:>12.1f}  {med['ray_overhead_s']:>14.1f}  "
-            f"{med['ray_overhead_share']:>5.1%}  {med['packing_s']:>9.1f}"
+            f"{med['ray_overhead_share']:>5.1%}  {med['packing_s']:>9.1f}  {med['ray_floor_s']:>7.1f}"
         )
     for n, runs in result["runs"].items():
         parts = ", ".join(f"{k} {v:.1f} s" for k, v in runs[0]["parts_s"].items())
