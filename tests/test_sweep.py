@@ -29,6 +29,7 @@ import yaml
 from aqrr.commands.cli import main
 from aqrr.commands.sweep import MARKER, cell_state, run_cell
 from aqrr.commands.sweep_bench import idle_times
+from aqrr.commands.sweep_bench import main as bench_main
 from aqrr.commands.sweep_spec import load_spec, parse_spec
 from aqrr.learning import loop
 from aqrr.learning.loop import StoppedEarly, train
@@ -208,6 +209,17 @@ def test_the_benchmarks_ray_overhead_is_the_busiest_nodes_idle_time():
 
     idle = idle_times(10.0, [cell("a", 4.0), cell("a", 5.0), cell("b", 6.0)], nodes=3)
     assert sorted(idle) == [1.0, 4.0, 10.0]  # the third node ran nothing
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [(["--repeat", "0"], "--repeat must be at least 1"), (["--variant", "nope"], "unknown variant 'nope'")],
+)
+def test_the_benchmark_refuses_bad_sizes_in_one_line(capsys, argv, message):
+    with pytest.raises(SystemExit) as stop:
+        bench_main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and message in err[-1] and "Traceback" not in "".join(err)
 
 
 def test_load_spec_reads_a_file(tmp_path):

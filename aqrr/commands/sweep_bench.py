@@ -29,6 +29,7 @@ from pathlib import Path
 
 from aqrr.commands.sweep import run_sweep
 from aqrr.commands.sweep_spec import Cell, parse_spec
+from aqrr.errors import ConfigError
 
 
 def bench_cells(
@@ -133,19 +134,25 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m aqrr.commands.sweep_bench", description=__doc__.split("\n\n")[0]
     )
-    p.add_argument("--cells", type=int, default=8)
-    p.add_argument("--seeds", type=int, default=30)
-    p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--variant", default="aqrr")
-    p.add_argument("--scenario", default="random")
+    p.add_argument("--cells", type=int, default=8, help="cells in the sweep (default 8)")
+    p.add_argument("--seeds", type=int, default=30, help="seeds a cell (default 30)")
+    p.add_argument("--episodes", type=int, default=20, help="episodes a cell (default 20)")
+    p.add_argument("--variant", default="aqrr", help="every cell's variant (default aqrr)")
+    p.add_argument("--scenario", default="random", help="every cell's scenario (default random)")
     p.add_argument("--maps", type=int, default=10, help="held-out evaluation maps per cell (default 10)")
     p.add_argument("--repeat", type=int, default=1, help="rounds of (1 node, 2 nodes); medians are reported")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print every round's figures as JSON")
     args = p.parse_args(argv)
+    for flag in ("cells", "seeds", "episodes", "repeat"):
+        if getattr(args, flag) < 1:
+            p.error(f"--{flag} must be at least 1, got {getattr(args, flag)}")
+    try:  # a bad variant, scenario or --maps: the SPEC's own one-line error
+        cells = bench_cells(args.cells, args.seeds, args.episodes, args.variant, args.scenario, args.maps)
+    except ConfigError as err:
+        p.error(str(err))
     from aqrr.learning import rundir  # noqa: F401  (the runner imports torch: not part of what is timed)
     from aqrr.study.machine import machine_info
 
-    cells = bench_cells(args.cells, args.seeds, args.episodes, args.variant, args.scenario, args.maps)
     load_before = os.getloadavg()
     runs: dict[int, list[dict]] = {1: [], 2: []}
     with tempfile.TemporaryDirectory(prefix="aqrr-sweep-bench-") as root:
