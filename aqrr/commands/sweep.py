@@ -20,7 +20,8 @@ import sys
 import tempfile
 import time
 import uuid
-from contextlib import contextmanager
+from collections import Counter
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -166,7 +167,8 @@ def _cell_task(cell: Cell, cell_dir: str, token: str, threads: int) -> dict:
             f"{out} is not this sweep's directory on node {socket.gethostname()}: on a cluster, "
             "--out must be on a filesystem every node shares, at the same path"
         )
-    (out / STARTS / f"{cell.name}@{uuid.uuid4().hex}").touch()
+    with suppress(OSError):  # progress is best effort: it must not fail the cell
+        (out / STARTS / f"{cell.name}@{uuid.uuid4().hex}").touch()
     return run_cell(
         cell, cell_dir, threads=threads, extra={"node": ray.get_runtime_context().get_node_id()[:8]}
     )
@@ -318,17 +320,12 @@ def dispatch(ray, cells: list[Cell], out: Path, cpus: int, retries: int, quiet: 
         shutil.rmtree(out / STARTS, ignore_errors=True)
 
 
-def starts(out: Path) -> dict[str, int]:
+def starts(out: Path) -> Counter[str]:
     """How often each cell's task has started, from DIR/.sweep-starts."""
-    counts: dict[str, int] = {}
     try:
-        names = os.listdir(out / STARTS)
+        return Counter(entry.rpartition("@")[0] for entry in os.listdir(out / STARTS))
     except OSError:
-        return counts
-    for entry in names:
-        name = entry.rpartition("@")[0]
-        counts[name] = counts.get(name, 0) + 1
-    return counts
+        return Counter()
 
 
 def _failed(cell: Cell, out: Path, err: BaseException, retries: int) -> dict:
