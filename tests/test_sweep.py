@@ -35,6 +35,7 @@ from aqrr.learning import loop
 from aqrr.learning.loop import StoppedEarly, train
 from aqrr.learning.rundir import EVAL, EVAL_PATHS, TRAINING_FILES, RunDir
 from aqrr.study.evaluate import evaluate
+from aqrr.world import ENV_ID
 from aqrr.world.scenarios import SCENARIOS
 
 SMALL = {"learning_starts": 64, "batch_size": 32, "buffer_size": 2000, "target_sync": 20}
@@ -234,7 +235,7 @@ def test_the_hash_covers_what_decides_the_files_and_nothing_else():
         return parse_spec({"cells": [dict(B, **changes)]})[0]
 
     c = cell()
-    assert c.run_record() == loop.run_record(c.config, list(c.seeds), c.scenario, loop.PATH_PLANNING, "cpu")
+    assert c.run_record() == loop.run_record(c.config, list(c.seeds), c.scenario, ENV_ID, "cpu")
     base = c.config_hash()
     assert cell().config_hash() == base and cell(name="other").config_hash() == base
     for changed in (cell(seeds=[3, 5]), cell(episodes=6), cell(eval={"maps": 4}), cell(set={"gamma": 0.9})):

@@ -36,9 +36,9 @@ from pathlib import Path
 from aqrr.errors import ConfigError
 from aqrr.learning.config import Config
 from aqrr.learning.variants import VARIANTS, preset
+from aqrr.world import ENV_ID
 from aqrr.world.scenarios import SCENARIOS
 
-PATH_PLANNING = "aqrr/PathPlanning-v0"  # aqrr.learning.loop's, without importing torch for a dry run
 HASH_FORMAT = 1  # bumped when what a cell's files hold changes meaning, so old cells are not kept
 CELL_KEYS = ("name", "variant", "scenario", "seeds", "episodes", "set", "eval", "device")
 REQUIRED = ("name", "variant", "scenario", "seeds", "episodes")
@@ -79,7 +79,7 @@ class Cell:
             "config": self.config.to_dict(),
             "seeds": list(self.seeds),
             "scenario": self.scenario,
-            "env_id": PATH_PLANNING,
+            "env_id": ENV_ID,
             "device": self.device,
         }
 

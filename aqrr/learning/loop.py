@@ -24,8 +24,7 @@ from aqrr.learning.learner import Learner
 from aqrr.learning.replay import extra_fields
 from aqrr.learning.rundir import RunDir
 from aqrr.learning.staging import EpisodeStager
-
-PATH_PLANNING = "aqrr/PathPlanning-v0"
+from aqrr.world import ENV_ID
 
 # What a checkpoint holds changes with the code; --resume refuses another format with a clear line instead of
 # failing somewhere inside.
@@ -72,7 +71,7 @@ def check_out(out: Path | None, what: str = "--out", file: bool = False) -> None
 
 
 def make_env(env_id: str, n_envs: int, scenario: str, cfg: Config):
-    if env_id == PATH_PLANNING:
+    if env_id == ENV_ID:
         from aqrr.world.env import PathPlanningVectorEnv
         from aqrr.world.scenarios import scenario as get_scenario
 
@@ -128,7 +127,7 @@ def check_resume_layout(rundir: RunDir, workers: int) -> None:
 def progress_label(scenario: str, env_id: str) -> str:
     """What a progress bar names: the scenario on the path-planning env, else the env (a scenario means
     nothing to CartPole)."""
-    return scenario if env_id == PATH_PLANNING else env_id
+    return scenario if env_id == ENV_ID else env_id
 
 
 def keep_freed_memory() -> None:
@@ -249,7 +248,7 @@ def train(
     progress: bool = True,
     trace_seeds=(),
     trace_episodes=(),
-    env_id: str = PATH_PLANNING,
+    env_id: str = ENV_ID,
     stop_after_checkpoints: int | None = None,
     max_steps: int | None = None,
     workers: int = 1,
