@@ -1,6 +1,9 @@
 # Two commands matter: `make study` (the whole pipeline) and `make test` (the test suite).
 # Each creates .venv and installs the exact pins of constraints.txt on first use.
 PY      ?= python3
+# Where torch comes from. Empty: pip's own indexes (PyPI's torch 2.13.0 is a CUDA build of several GB on Linux).
+# On a machine without a GPU: make venv TORCH_INDEX=https://download.pytorch.org/whl/cpu
+TORCH_INDEX ?=
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
@@ -12,7 +15,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -c constraints.txt torch==2.13.0
+	$(BIN)/pip install --quiet -c constraints.txt $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX)) torch==2.13.0
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev]'
 	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
 	touch $(STAMP)
@@ -45,8 +48,10 @@ sensitivity: $(STAMP)
 smoke: $(STAMP)
 	PATH=$(abspath $(BIN)):$$PATH $(BIN)/python -m aqrr.commands.smoke
 
+# One torch thread per process, as every recorded run (docs/bench-runs.csv): the cores check needs fewer
+# threads per process than the workers use together.
 bench: $(STAMP)
-	$(BIN)/aqrr bench
+	$(BIN)/aqrr --threads 1 bench
 
 # ddqn solving CartPole-v1 at the budget of docs/learner.md: minutes, so a command rather than a test.
 cartpole: $(STAMP)

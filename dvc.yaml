@@ -22,16 +22,13 @@ stages:
       -p params_file params.yaml
       -p eval_maps ${eval.maps}
       -p trace_seeds ${trace.seeds} -p trace_episodes ${trace.episodes}
-    # The modules a training depends on, not all of aqrr/: editing the report code must not retrain.
+    # The folders a training runs (docs/study.md, "What a stage depends on"): editing a report never retrains.
     deps:
       - aqrr/__init__.py
       - aqrr/errors.py
       - aqrr/world
       - aqrr/learning
-      - aqrr/study/evaluate.py
-      - aqrr/study/recording.py
-      - aqrr/study/plotting.py
-      - aqrr/study/stats.py
+      - aqrr/evaluation
       - notebooks/train.py
     params:
       - study.seeds
@@ -106,26 +103,21 @@ stages:
       - reports/recordings:
           cache: false
 
-  # The sensitivity study (`make sensitivity`): a sweep stage per question, each `aqrr sweep` of the SPEC
-  # that aqrr/study/questions.py writes from params.yaml, then its report. A sweep's directory persists
-  # between runs (DVC does not delete it first), so a rerun keeps every cell whose config hash is unchanged
-  # and trains only what changed. `aqrr sweep` starts a local Ray: run these stages inside a loopback-only
-  # network namespace on a machine where Ray must not bind to the network (the Makefile does).
-  sweep:
+  # The sensitivity study (`make sensitivity`): per question, a spec stage writes the SPEC of its sweep from
+  # the declarations in aqrr/study/sensitivity/questions.py and params.yaml, and a sweep stage runs it with
+  # `aqrr sweep`; then the report. The spec stage depends on all of aqrr/ and takes seconds; a SPEC that comes
+  # out the same leaves its sweep as it is. A sweep's directory persists between runs (DVC does not delete it
+  # first), so a rerun keeps every cell whose config hash is unchanged and trains only what changed. `aqrr
+  # sweep` starts a local Ray: run these stages inside a loopback-only network namespace on a machine where Ray
+  # must not bind to the network (the Makefile does).
+  spec:
     matrix:
       name: ${sensitivity.sweeps}
     cmd: >-
-      python -m aqrr.study.questions ${item.name} --out runs/sensitivity/${item.name}.yaml &&
-      aqrr sweep runs/sensitivity/${item.name}.yaml --out runs/sensitivity/${item.name}
+      mkdir -p runs/sensitivity &&
+      python -m aqrr.study.sensitivity.questions ${item.name} --out runs/sensitivity/${item.name}.yaml
     deps:
-      - aqrr/__init__.py
-      - aqrr/errors.py
-      - aqrr/world
-      - aqrr/learning
-      - aqrr/study/evaluate.py
-      - aqrr/study/questions.py
-      - aqrr/commands/sweep.py
-      - aqrr/commands/sweep_spec.py
+      - aqrr
     params:
       - sensitivity.seeds
       - sensitivity.episodes
@@ -134,6 +126,21 @@ stages:
       - eval
     outs:
       - runs/sensitivity/${item.name}.yaml
+
+  sweep:
+    matrix:
+      name: ${sensitivity.sweeps}
+    cmd: aqrr sweep runs/sensitivity/${item.name}.yaml --out runs/sensitivity/${item.name}
+    # The SPEC and the folders a cell runs; not aqrr/commands (the CLI's parsing changes no cell's result).
+    deps:
+      - aqrr/__init__.py
+      - aqrr/errors.py
+      - aqrr/world
+      - aqrr/learning
+      - aqrr/evaluation
+      - aqrr/sweep
+      - runs/sensitivity/${item.name}.yaml
+    outs:
       - runs/sensitivity/${item.name}:
           persist: true
 

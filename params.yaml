@@ -45,17 +45,17 @@ report:
   bootstrap_seed: 0
   random_maps_shown: 6  # the paper's Fig. 10 shows six random maps
 
-# The sensitivity study (aqrr/study/questions.py, reports/sensitivity.md): every cell trains seeds 0..seeds-1
+# The sensitivity study (aqrr/study/sensitivity/questions.py, reports/sensitivity.md): every cell trains seeds 0..seeds-1
 # for `episodes` episodes (the budget question 3x as many), over `config` above, evaluated greedily on
 # eval.maps held-out maps; the blocked-scenario question trains blocked_seeds, a full study cell's.
 sensitivity:
-  # The sweeps, one DVC stage each (a test holds them equal to aqrr.study.questions.sweeps()).
+  # The sweeps, one DVC stage each (a test holds them equal to aqrr.study.sensitivity.questions.sweeps()).
   sweeps: [reference, horizon, consistency, leave_one_out, averaging, selection, blocked, budget, shaping]
   seeds: 30
   episodes: 100
   blocked_seeds: 100
 
-# `python -m aqrr.smoke` (make smoke) merges this over the values above in a temporary copy of the repo
+# `python -m aqrr.commands.smoke` (make smoke) merges this over the values above in a temporary copy of the repo
 # and runs the same pipeline there. Nothing else reads it. Semantics stay those of the study (1000 steps
 # per episode): only the sizes shrink. One worker: starting a worker server costs a stage ~15 s on a slow
 # host (20 of its 43 s), about a fifth of CI's time over 14 stages; tests/test_notebooks.py runs the train

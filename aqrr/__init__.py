@@ -3,11 +3,13 @@
 Importing the package registers the gymnasium environment ``aqrr/PathPlanning-v0``. The learner's API is
 re-exported lazily, so that `gymnasium.make("aqrr/PathPlanning-v0")` does not import torch:
 ``aqrr.PRESETS``, ``aqrr.Config`` and ``aqrr.train``. Greedy evaluation is ``aqrr.evaluate.evaluate``
-(``aqrr.evaluate`` is the module ``aqrr.study.evaluate``).
+(``aqrr.evaluate`` is the module ``aqrr.evaluation.greedy``).
 
 The layers, each importing only those before it: ``aqrr.world`` (geometry, maps, scenarios, the env),
 ``aqrr.learning`` (config, variants, networks, replay, the learner, its loop and workers, the run directory),
-``aqrr.study`` (evaluation, statistics, tables, figures, recordings, the report) and ``aqrr.commands``.
+``aqrr.evaluation`` (what a stage runs after training: greedy evaluation, recording, summary),
+``aqrr.sweep`` (the sweep executor), ``aqrr.study`` (the studies' statistics, tables, figures and reports),
+``aqrr.bench`` and ``aqrr.commands``.
 """
 
 import os as _os
@@ -26,7 +28,7 @@ _register_envs()
 _LAZY = {
     "PRESETS": ("aqrr.learning.variants", "PRESETS"),
     "Config": ("aqrr.learning.config", "Config"),
-    "train": ("aqrr.learning.loop", "train"),
+    "train": ("aqrr.learning.training", "train"),
 }
 
 
@@ -37,5 +39,5 @@ def __getattr__(name: str):
         module, attr = _LAZY[name]
         return getattr(importlib.import_module(module), attr)
     if name == "evaluate":  # the module, imported on first use like the rest
-        return importlib.import_module("aqrr.study.evaluate")
+        return importlib.import_module("aqrr.evaluation.greedy")
     raise AttributeError(f"module 'aqrr' has no attribute {name!r}")

@@ -28,7 +28,8 @@ from pathlib import Path
 from IPython.display import Markdown, display
 
 from aqrr.learning import variants
-from aqrr.study import report
+from aqrr.study.options import Options
+from aqrr.study.reproduction.report import write_reproduction_report
 from aqrr.world.scenarios import SCENARIOS, study_scenarios
 
 # %% tags=["parameters"]
@@ -41,13 +42,13 @@ random_maps_shown = 6  # held-out random maps drawn in the paths figure (the pap
 
 # %%
 started = time.time()
-opt = report.Options(
+opt = Options(
     last=int(last_episodes),
     n_resamples=int(n_resamples),
     seed=int(bootstrap_seed),
     random_maps_shown=int(random_maps_shown),
 )
-readme = report.write_report(runs, out, opt, started=started)
+readme = write_reproduction_report(runs, out, opt, started=started)
 print(f"wrote {readme} in {time.time() - started:.1f} s")
 
 # %% [markdown]

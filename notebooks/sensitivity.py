@@ -20,7 +20,7 @@
 # Reads every cell of the sensitivity sweeps under `runs` (`<runs>/<sweep>/<cell>/`, written by
 # `aqrr sweep`), writes `out/sensitivity.md` with its tables (Markdown + CSV) and figures (PNG) under
 # `out/sensitivity/`, and shows the closing verdicts here. The questions are declared in
-# `aqrr/study/questions.py`, their answers computed in `aqrr/study/answers.py`.
+# `aqrr/study/sensitivity/questions.py`, their answers computed in `aqrr/study/sensitivity/answers.py`.
 
 # %%
 import time
@@ -28,8 +28,8 @@ from pathlib import Path
 
 from IPython.display import Markdown, display
 
-from aqrr.study import sensitivity_report
-from aqrr.study.tables import Options
+from aqrr.study.options import Options
+from aqrr.study.sensitivity.report import write_sensitivity_report
 
 # %% tags=["parameters"]
 runs = "runs/sensitivity"  # the sweeps' folder: <runs>/<sweep>/<cell>/
@@ -41,7 +41,7 @@ bootstrap_seed = 0
 # %%
 started = time.time()
 opt = Options(last=int(last_episodes), n_resamples=int(n_resamples), seed=int(bootstrap_seed))
-report = sensitivity_report.write_report(runs, out, opt, started=started)
+report = write_sensitivity_report(runs, out, opt, started=started)
 print(f"wrote {report} in {time.time() - started:.1f} s")
 
 # %% [markdown]

@@ -31,14 +31,14 @@ import numpy as np
 import torch
 import yaml
 
-from aqrr.learning.loop import train
+from aqrr.evaluation import plotting
+from aqrr.evaluation import recording as rec
+from aqrr.evaluation.greedy import evaluate
+from aqrr.evaluation.summary import per_training
 from aqrr.learning.rundir import RunDir
+from aqrr.learning.training import train
 from aqrr.learning.variants import preset
 from aqrr.learning.workers import stop_worker_server
-from aqrr.study import plotting
-from aqrr.study import recording as rec
-from aqrr.study.evaluate import evaluate
-from aqrr.study.stats import per_training
 from aqrr.world.scenarios import scenario as get_scenario
 
 # %% tags=["parameters"]
@@ -64,7 +64,7 @@ if int(threads):
 sc = get_scenario(scenario)
 run_dir = RunDir(out)
 overrides = yaml.safe_load(Path(params_file).read_text()).get("config", {}) if params_file else {}
-cfg = preset(variant).replace(**overrides, episodes=int(episodes))
+cfg = preset(variant).with_values(overrides).replace(episodes=int(episodes))
 seed_list = list(range(int(seeds)))
 traced_episodes = sorted({int(round(e)) for e in np.linspace(0, cfg.episodes - 1, int(trace_episodes))})
 print(f"{variant} on {scenario}: {len(seed_list)} seeds x {cfg.episodes} episodes on {device}")

@@ -19,8 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from aqrr.evaluation import recording
 from aqrr.learning.rundir import RunDir
-from aqrr.study import recording
+from aqrr.study.reproduction import greedy_recording
 
 
 def _strips(chunks: dict, entity: str) -> list[np.ndarray]:
@@ -40,7 +41,7 @@ def check(runs: Path, rrd: Path) -> list[tuple[str, int, int]]:
         table, paths = RunDir(cell).read_eval()
         compared = equal = 0
         for map_seed in sorted(set(table["map_seed"])):
-            root = recording._greedy_root(scenario, int(map_seed))
+            root = greedy_recording.map_root(scenario, int(map_seed))
             theirs = _strips(chunks, f"/{root}/{variant}")
             if not theirs:
                 continue  # a held-out map the recording does not show

@@ -1,45 +1,60 @@
-"""Rewrite dvc.lock's entries for the code dependencies that changed, with DVC's own hashing; nothing else.
+"""Rewrite dvc.lock's code and SPEC dependencies for the code as it stands, with DVC's own hashing.
 
 For a change checked to leave every stage's outputs as they are when the stages' runs are not in this
-checkout's DVC cache (`dvc commit` needs them). Outputs, params and absent deps keep their lock entries.
+checkout's DVC cache (`dvc commit` needs them). Each stage's lock entry is rewritten from dvc.yaml: every dep
+present here is hashed anew (a dep that dvc.yaml added gets an entry, one it dropped loses its entry), params
+and outputs keep their lock values. An output that dvc.yaml moved to another stage keeps its hash. A stage
+whose lock entry would have no output hash (never run) is left out of the lock, as DVC leaves it.
 
     .venv/bin/python scripts/relock_code_deps.py
 """
 
-import re
-
 from dvc.dependency import ParamsDependency
 from dvc.repo import Repo
+from dvc.stage.serialize import to_lockfile
+from dvc.utils.serialize import dump_yaml, load_yaml
+
+LOCK = "dvc.lock"
 
 
-def changed_deps(repo: Repo) -> dict[str, tuple[str, int, int | None]]:
-    """path -> (md5, size, nfiles) for each present, non-params dep whose hash differs from the lock's."""
-    new = {}
-    for stage in repo.index.stages:
-        for dep in stage.deps:
-            if isinstance(dep, ParamsDependency) or dep.def_path in new or not dep.exists:
-                continue
-            old = dep.hash_info.value
-            dep.save()
-            if dep.hash_info.value != old:
-                new[dep.def_path] = (dep.hash_info.value, dep.meta.size, dep.meta.nfiles)
-    return new
+def locked_outs(lock: dict) -> dict[str, dict]:
+    """out path -> its lock entry, whichever stage held it."""
+    return {o["path"]: o for entry in lock["stages"].values() for o in entry.get("outs", [])}
+
+
+def order(old: dict):
+    """dvc.yaml's order of stage definitions; inside a matrix, the old lock's order (new entries last)."""
+    groups = list(load_yaml("dvc.yaml")["stages"])
+    before = list(old["stages"])
+
+    def key(item):
+        name = item[0]
+        return groups.index(name.split("@")[0]), before.index(name) if name in before else len(before), name
+
+    return key
 
 
 def main() -> None:
-    text = open("dvc.lock").read()
-    for path, (md5, size, nfiles) in changed_deps(Repo(".")).items():
-        entry = re.compile(
-            rf"(- path: {re.escape(path)}\n(\s+)hash: md5\n\s+md5: )\S+(\n\s+size: )\d+(\n\s+nfiles: \d+)?"
-        )
-
-        def new_entry(m, md5=md5, size=size, nfiles=nfiles):
-            tail = f"\n{m.group(2)}nfiles: {nfiles}" if nfiles is not None else ""
-            return f"{m.group(1)}{md5}{m.group(3)}{size}{tail}"
-
-        text, n = entry.subn(new_entry, text)
-        print(f"{path}: {md5} in {n} entries")
-    open("dvc.lock", "w").write(text)
+    old = load_yaml(LOCK)
+    outs = locked_outs(old)
+    stages = {}
+    for stage in Repo(".").index.stages:
+        for dep in stage.deps:
+            if not isinstance(dep, ParamsDependency) and dep.exists:
+                dep.save()
+        for out in stage.outs:
+            if not out.hash_info and out.def_path in outs:
+                entry = outs[out.def_path]
+                out.hash_info = type(out.hash_info)(entry["hash"], entry[entry["hash"]])
+                out.meta = type(out.meta).from_dict(entry)
+        for param in stage.deps:
+            if isinstance(param, ParamsDependency) and not param.hash_info:
+                param.save()
+        if all(o.hash_info for o in stage.outs):
+            stages.update(to_lockfile(stage))
+    changed = sorted(k for k in stages if stages[k] != old["stages"].get(k))
+    dump_yaml(LOCK, {"schema": old["schema"], "stages": dict(sorted(stages.items(), key=order(old)))})
+    print(f"{len(changed)} of {len(stages)} stages relocked: {', '.join(changed) or 'none'}")
 
 
 if __name__ == "__main__":

@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from aqrr.commands.bench import run_bench
-from aqrr.commands.bench_flops import update_flops
-from aqrr.commands.bench_timers import gradient_step_rate, learner_timer, matmul_profile
-from aqrr.commands.bench_verdicts import host_drift_warning, shared_cores_warning, target_verdicts
+from aqrr.bench import targets
+from aqrr.bench.flops import update_flops
+from aqrr.bench.run import run_bench
+from aqrr.bench.targets import TARGETS, Target, target
+from aqrr.bench.timers import gradient_step_rate, learner_timer, matmul_profile
+from aqrr.bench.verdicts import host_drift_warning, shared_cores_warning, target_verdicts
 from aqrr.learning.variants import PRESETS, preset
 
 
@@ -94,7 +96,7 @@ def test_sb3_timer_leaves_no_log_folder(tmp_path, monkeypatch):
     pytest.importorskip("stable_baselines3")
     import tempfile
 
-    from aqrr.commands.bench_timers import sb3_timer
+    from aqrr.bench.timers import sb3_timer
 
     monkeypatch.delenv("SB3_LOGDIR", raising=False)
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
@@ -137,7 +139,7 @@ def test_host_drift_warning_flags_a_reference_that_changed_during_the_run():
 
 
 @pytest.mark.slow
-def test_bench_json_is_one_document_in_the_issues_shape(capsys):
+def test_bench_json_is_one_document_in_the_documented_shape(capsys):
     # --quick at E = 1 only (no E = 100, so no gradient-step rows): references, both presets, env and SB3.
     report = run_bench(quick=True, as_json=True, seeds=(1,), workers=1)
     out, err = capsys.readouterr()
@@ -159,10 +161,10 @@ def test_bench_json_is_one_document_in_the_issues_shape(capsys):
 
 
 def _fake_timings(monkeypatch, rate):
-    """Replace every timing in aqrr.commands.bench by a fake: each call is logged; the k-th timing of a row
+    """Replace every timing in aqrr.bench.run by a fake: each call is logged; the k-th timing of a row
     reads rate(preset, E, workers, k), SB3's k-th reads 10 k."""
-    import aqrr.commands.bench as bench
-    import aqrr.commands.envbench
+    import aqrr.bench.env
+    import aqrr.bench.run as bench
 
     log, counts = [], {}
 
@@ -189,12 +191,12 @@ def _fake_timings(monkeypatch, rate):
     monkeypatch.setattr(bench, "gradient_step_rate", lambda name, E, steps, device: (1.0, 0.0))
     profile = {"bmm_s_per_step": 1.0, "ops_s_per_step": 2.0, "bmm_flops_per_step": 1.0}
     monkeypatch.setattr(bench, "matmul_profile", lambda name, E, steps: profile)
-    monkeypatch.setattr(aqrr.commands.envbench, "benchmark_env", lambda **kw: {"env_steps_per_s": 1.0})
+    monkeypatch.setattr(aqrr.bench.env, "benchmark_env", lambda **kw: {"env_steps_per_s": 1.0})
     return log
 
 
 def test_bench_times_the_targets_rows_and_sb3_in_interleaved_rounds(monkeypatch):
-    import aqrr.commands.bench as bench
+    import aqrr.bench.run as bench
 
     log = _fake_timings(monkeypatch, lambda name, E, workers, k: float(k))
     report = bench.run_bench(as_json=True, seeds=(1, 10), workers=2)
@@ -221,7 +223,7 @@ def test_bench_times_the_targets_rows_and_sb3_in_interleaved_rounds(monkeypatch)
 
 
 def test_bench_gives_each_rounds_own_ratios_beside_the_ratio_of_medians(monkeypatch, capsys):
-    import aqrr.commands.bench as bench
+    import aqrr.bench.run as bench
 
     # aqrr at E = 1 reads 1, 2, 4 in rounds 1-3; at E = 100, 300, 200, 100 (two workers: twice that).
     def rate(name, E, workers, k):
@@ -239,7 +241,7 @@ def test_bench_gives_each_rounds_own_ratios_beside_the_ratio_of_medians(monkeypa
 
 
 def test_bench_gives_the_median_of_the_rounds_ratios_which_keeps_each_rounds_pairing(monkeypatch):
-    import aqrr.commands.bench as bench
+    import aqrr.bench.run as bench
 
     # aqrr at E = 1 reads 1, 4, 2 in rounds 1-3 and at E = 100 300, 200, 100: the medians (2 and 200) come
     # from different rounds, so the medians' ratio (100) is not the median of the rounds' ratios (50).
@@ -255,19 +257,24 @@ def test_bench_gives_the_median_of_the_rounds_ratios_which_keeps_each_rounds_pai
     assert report["aqrr_e100_workers2_over_sb3_median_of_rounds"] == 20.0  # [60, 20, 6.67]
 
 
+# Each target's threshold, and figures just above and just below it.
+E1, SB3, FLOP = (target(n).threshold for n in ("over_e1", "over_sb3", "flop_utilization"))
+ABOVE, BELOW = 1.01, 0.99
+
+
 def _report_for_targets(**flags):
     rows = [
-        {"preset": "aqrr", "seeds": 100, "workers": 1, "flop_utilization": 0.45},
-        {"preset": "aqrr", "seeds": 100, "workers": 2, "flop_utilization": 0.39},
-        {"preset": "ddqn", "seeds": 100, "workers": 2, "flop_utilization": 0.50},
+        {"preset": "aqrr", "seeds": 100, "workers": 1, "flop_utilization": FLOP * ABOVE},
+        {"preset": "aqrr", "seeds": 100, "workers": 2, "flop_utilization": FLOP * BELOW},
+        {"preset": "ddqn", "seeds": 100, "workers": 2, "flop_utilization": FLOP * 2},
     ]
     report = {"results": rows, "cores_look_shared": False, "host_speed_changed": False}
     report |= {
-        "aqrr_e100_workers2_over_e1": 15.2,
-        "aqrr_e100_workers2_over_e1_median_of_rounds": 14.9,
-        "aqrr_e100_workers2_over_sb3": 19.0,
-        "aqrr_e100_workers2_over_sb3_median_of_rounds": 19.4,
-        "aqrr_e100_over_e1": 9.0,  # one process: no SB3 ratio, no rounds
+        "aqrr_e100_workers2_over_e1": E1 * ABOVE,
+        "aqrr_e100_workers2_over_e1_median_of_rounds": E1 * BELOW,
+        "aqrr_e100_workers2_over_sb3": SB3 * 1.2,
+        "aqrr_e100_workers2_over_sb3_median_of_rounds": SB3 * 1.3,
+        "aqrr_e100_over_e1": E1 * 0.6,  # one process: no SB3 ratio, no rounds
     }
     return report | flags
 
@@ -275,22 +282,23 @@ def _report_for_targets(**flags):
 def test_target_verdicts_read_each_target_off_the_report_for_the_workers_asked():
     v = {t["target"]: t for t in target_verdicts(_report_for_targets(), 2)}
     assert list(v) == ["over_e1", "over_sb3", "flop_utilization"]
-    assert (v["over_e1"]["value"], v["over_e1"]["met"]) == (15.2, True)
-    assert (v["over_e1"]["median_of_rounds"], v["over_e1"]["met_by_median_of_rounds"]) == (14.9, False)
+    assert (v["over_e1"]["value"], v["over_e1"]["met"]) == (E1 * ABOVE, True)
+    assert (v["over_e1"]["median_of_rounds"], v["over_e1"]["met_by_median_of_rounds"]) == (E1 * BELOW, False)
+    assert v["over_e1"]["at_least"] == E1
     assert v["over_sb3"]["met"] is True and v["over_sb3"]["met_by_median_of_rounds"] is True
     # aqrr's own two-worker row, not ddqn's nor the one-process one.
-    assert (v["flop_utilization"]["value"], v["flop_utilization"]["met"]) == (0.39, False)
+    assert (v["flop_utilization"]["value"], v["flop_utilization"]["met"]) == (FLOP * BELOW, False)
     assert v["flop_utilization"]["met_by_median_of_rounds"] is None
     assert all(t["counted"] and t["workers"] == 2 for t in v.values())
 
     one = {t["target"]: t for t in target_verdicts(_report_for_targets(), 1)}
     assert (one["over_e1"]["value"], one["over_e1"]["met"], one["over_e1"]["median_of_rounds"]) == (
-        9.0,
+        E1 * 0.6,
         False,
         None,
     )
     assert one["over_sb3"]["value"] is None and one["over_sb3"]["met"] is None  # SB3 not measured
-    assert (one["flop_utilization"]["value"], one["flop_utilization"]["met"]) == (0.45, True)
+    assert (one["flop_utilization"]["value"], one["flop_utilization"]["met"]) == (FLOP * ABOVE, True)
 
 
 @pytest.mark.parametrize(
@@ -303,30 +311,33 @@ def test_target_verdicts_are_not_counted_for_a_quick_or_warned_run(flags, quick)
 
 
 def test_bench_ends_with_the_targets_met_or_missed_by_the_medians_and_the_rounds_median(monkeypatch, capsys):
-    import aqrr.commands.bench as bench
+    import aqrr.bench.run as bench
 
-    # aqrr at E = 1 reads 1, 2, 4 in rounds 1-3, at E = 100 with two workers 14, 30, 40: the medians' ratio is
-    # 30 / 2 = 15, met, and the rounds' ratios 14, 15, 10 have median 14, missed. SB3 reads 10, 20, 30.
+    # aqrr at E = 1 reads 1, 2, 4 in rounds 1-3, at E = 100 with two workers 14, 30, 40 (x E1 / 15): the
+    # medians' ratio is 30 / 2 = 15 (x E1 / 15), met, and the rounds' ratios 14, 15, 10 (the same) have
+    # median 14, missed. SB3 reads 10, 20, 30.
     def rate(name, E, workers, k):
-        return float((1, 2, 4)[k - 1]) if E == 1 else float((14, 30, 40)[k - 1])
+        return float((1, 2, 4)[k - 1]) if E == 1 else (14, 30, 40)[k - 1] * E1 / 15
 
     _fake_timings(monkeypatch, rate)
     report = bench.run_bench(as_json=False, seeds=(1, 100), workers=2)
     out = capsys.readouterr().out
     v = {t["target"]: t for t in report["targets"]}
-    assert (v["over_e1"]["value"], v["over_e1"]["median_of_rounds"]) == (15.0, 14.0)
+    assert (v["over_e1"]["value"], v["over_e1"]["median_of_rounds"]) == pytest.approx((E1, E1 * 14 / 15))
     assert v["over_e1"]["met"] is True and v["over_e1"]["met_by_median_of_rounds"] is False
-    assert v["over_sb3"]["value"] == 1.5 and v["over_sb3"]["met"] is False
+    assert v["over_sb3"]["value"] == pytest.approx(1.5 * E1 / 15) and v["over_sb3"]["met"] is False
     rows = {(r["preset"], r["seeds"], r["workers"]): r for r in report["results"]}
     assert v["flop_utilization"]["value"] == rows["aqrr", 100, 2]["flop_utilization"]
-    assert "issue 3's targets, aqrr at E = 100 with 2 workers:\n" in out
-    assert "  >= 15x its own E = 1 loop: 15.00x met; by the rounds' median 14.00x MISSED\n" in out
-    assert "  >= 15x SB3 DQN single-seed: 1.50x MISSED" in out
+    assert "targets (docs/speed.md), aqrr at E = 100 with 2 workers:\n" in out
+    assert f"  over_e1 >= {E1:g}x: {E1:.2f}x met; by the rounds' median {E1 * 14 / 15:.2f}x MISSED\n" in out
+    assert f"  over_sb3 >= {SB3:g}x: {1.5 * E1 / 15:.2f}x MISSED" in out
     assert "not to be counted" not in out
+    # The fake env reads 1 env-step/s, which no threshold meets.
+    assert "(env_steps_per_s >= 500,000 env-steps/s: MISSED)" in out
 
 
 def test_bench_without_e100_has_no_targets(monkeypatch):
-    import aqrr.commands.bench as bench
+    import aqrr.bench.run as bench
 
     _fake_timings(monkeypatch, lambda name, E, workers, k: 1.0)
     assert "targets" not in bench.run_bench(as_json=True, seeds=(1, 10), workers=2)
@@ -335,7 +346,7 @@ def test_bench_without_e100_has_no_targets(monkeypatch):
 @pytest.mark.parametrize("sb3", [True, False])
 @pytest.mark.parametrize("seeds", [(1, 100), (1, 10)])
 def test_bench_progress_bar_ticks_once_per_measurement_and_ends_full(monkeypatch, capsys, seeds, sb3):
-    import aqrr.commands.bench as bench
+    import aqrr.bench.run as bench
 
     log = _fake_timings(monkeypatch, lambda name, E, workers, k: 1.0)
     if not sb3:
@@ -365,7 +376,7 @@ def test_bench_cli_quiet_drops_the_progress_bar(monkeypatch, capsys, quiet):
 
 
 def test_bench_measures_an_e_given_twice_once(monkeypatch, capsys):
-    import aqrr.commands.bench as bench
+    import aqrr.bench.run as bench
 
     log = _fake_timings(monkeypatch, lambda name, E, workers, k: 1.0)
     report = bench.run_bench(as_json=True, seeds=(1, 10, 10), workers=2)
@@ -374,3 +385,63 @@ def test_bench_measures_an_e_given_twice_once(monkeypatch, capsys):
     ]
     assert sum(e[0] == "setup" for e in log) == 6
     assert "20/20" in capsys.readouterr().err  # the bar ends full, as for seeds (1, 10)
+
+
+def test_a_target_reads_its_bound_either_way_and_nothing_unmeasured():
+    at_least = Target("a", "aqrr bench", "a ratio", 2.0, "x")
+    at_most = Target("b", "aqrr bench", "a share", 0.05, "%", at_most=True)
+    assert [at_least.met(v) for v in (1.99, 2.0, 2.01, None)] == [False, True, True, None]
+    assert [at_most.met(v) for v in (0.049, 0.05, 0.051, None)] == [True, True, False, None]
+    assert (at_least.bound, at_most.bound) == (">= 2x", "<= 5%")
+    assert (at_least.show(14.968), at_most.show(0.0743)) == ("14.97x", "7.4%")
+    assert target("env_steps_per_s").bound == ">= 500,000 env-steps/s"
+
+
+def test_the_targets_have_one_name_each_and_the_verdicts_read_them():
+    from aqrr.bench.verdicts import LEARNER_TARGETS
+
+    assert len({t.name for t in TARGETS}) == len(TARGETS)
+    assert set(LEARNER_TARGETS) <= set(TARGETS)
+    assert [t["target"] for t in target_verdicts(_report_for_targets(), 2)] == [
+        t.name for t in LEARNER_TARGETS
+    ]
+
+
+def test_docs_speed_md_shows_the_targets_table():
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "speed.md").read_text()
+    table = targets.markdown_table()
+    assert table.count("\n") == len(TARGETS) + 1
+    assert f"\n{table}\n\n" in page
+
+
+def test_the_sweep_benchmark_judges_the_speedup_and_each_node_counts_overhead():
+    from aqrr.bench.sweep import report, target_verdicts
+
+    share, speedup = target("ray_overhead_share").threshold, target("speedup").threshold
+    median = {n: {"ray_overhead_share": share * f} for n, f in ((1, BELOW), (2, ABOVE))}
+    verdicts = target_verdicts(median, speedup * BELOW)
+    assert [(v["target"], v["nodes"], v["met"]) for v in verdicts] == [
+        ("speedup", 2, False),
+        ("ray_overhead_share", 1, True),
+        ("ray_overhead_share", 2, False),
+    ]
+    run = {"cell_own_s": [1.0], "parts_s": {"connect": 0.5}}
+    stats = {
+        k: 1.0 for k in ("cluster_start_s", "sweep_wall_s", "cells_per_hour", "ray_overhead_s", "packing_s")
+    }
+    result = {
+        "setup": {"cells": 1, "seeds": 1, "episodes": 1, "variant": "aqrr", "scenario": "random", "maps": 1},
+        "machine": {"cpu": "cpu", "cores": 2, "load_before": [0.0], "load_after": [0.0]},
+        "median": {
+            n: stats | {"ray_overhead_share": m["ray_overhead_share"], "ray_floor_s": 1.0}
+            for n, m in median.items()
+        },
+        "runs": {1: [run], 2: [run]},
+        "speedup": speedup * BELOW,
+        "targets": verdicts,
+    }
+    text = report(result)
+    assert f"  speedup >= {speedup:g}x, 2 nodes: {speedup * BELOW:.2f}x MISSED" in text
+    assert f"  ray_overhead_share <= {share:.0%}, 1 node: {share * BELOW:.1%} met" in text

@@ -10,7 +10,7 @@ import torch
 
 from aqrr.commands.cartpole import CARTPOLE, greedy_returns, solve_cartpole
 from aqrr.commands.cli import main
-from aqrr.learning.config import ConfigError
+from aqrr.errors import ConfigError
 from aqrr.learning.nets import init_params, q_values
 
 

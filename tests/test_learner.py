@@ -11,7 +11,7 @@ import torch
 
 from aqrr.learning.config import Config
 from aqrr.learning.learner import Learner
-from aqrr.learning.loop import keep_freed_memory, train
+from aqrr.learning.loop import keep_freed_memory
 from aqrr.learning.nets import (
     StackedAdam,
     _weight_grad,
@@ -23,6 +23,7 @@ from aqrr.learning.nets import (
     unflatten,
     with_ones,
 )
+from aqrr.learning.training import train
 from aqrr.learning.variants import PRESETS
 
 
@@ -397,7 +398,7 @@ def test_package_exports_the_learner_api():
 
     assert aqrr.PRESETS["aqrr"].avg_k == 5 and aqrr.train is train
     assert isinstance(aqrr.Config(), Config)
-    # aqrr.evaluate is the module aqrr.study.evaluate, reachable without importing it by name (a fresh
+    # aqrr.evaluate is the module aqrr.evaluation.greedy, reachable without importing it by name (a fresh
     # interpreter: here other tests have imported it already)
     code = "import aqrr; assert callable(aqrr.evaluate.evaluate)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0

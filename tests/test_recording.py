@@ -7,8 +7,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from aqrr.evaluation import recording
 from aqrr.learning import variants
-from aqrr.study import recording
+from aqrr.study.reproduction import greedy_recording
 from aqrr.world.geometry import WORLD_SIZE
 from aqrr.world.scenarios import SCENARIOS
 
@@ -253,7 +254,7 @@ def _study_eval(n_seeds=100, n_maps=100, seed=0):
 def test_greedy_paths_every_variant_on_its_maps(tmp_path):
     runs = _study_eval(n_seeds=3, n_maps=8)
     pairs = {k: (r.eval, r.eval_paths) for k, r in runs.items()}  # a plain mapping works as well
-    out = recording.write_greedy_paths(tmp_path / "g.rrd", pairs, get_map=_fake_map)
+    out = greedy_recording.write_greedy_paths(tmp_path / "g.rrd", pairs, get_map=_fake_map)
     chunks = recording.read_chunks(out)
     held_out = SCENARIOS[DRAWN_NAME].eval_map_seeds(6)
     roots = {FIXED_NAME: [(FIXED_NAME, recording.FIXED)]}
@@ -288,5 +289,5 @@ def test_greedy_paths_every_variant_on_its_maps(tmp_path):
 
 
 def test_greedy_paths_at_study_size_stay_small(tmp_path):
-    out = recording.write_greedy_paths(tmp_path / "g.rrd", _study_eval(), get_map=_fake_map)
+    out = greedy_recording.write_greedy_paths(tmp_path / "g.rrd", _study_eval(), get_map=_fake_map)
     assert out.stat().st_size <= 5e6

@@ -2,6 +2,7 @@
 added to the registries alone trains, evaluates and records with no other edit. (That it appears in the
 report's tables is tests/test_report.py's.) Run directories load as data only."""
 
+import ast
 import subprocess
 import sys
 from pathlib import Path
@@ -13,12 +14,12 @@ import yaml
 
 from aqrr.commands.cli import main
 from aqrr.errors import ConfigError
+from aqrr.evaluation import recording
+from aqrr.evaluation.greedy import evaluate
 from aqrr.learning import variants
-from aqrr.learning.loop import train
 from aqrr.learning.rundir import RunDir
+from aqrr.learning.training import train
 from aqrr.learning.variants import VARIANTS, Variant
-from aqrr.study import recording
-from aqrr.study.evaluate import evaluate
 from aqrr.world import maps
 from aqrr.world.scenarios import SCENARIOS, Scenario, study_scenarios
 
@@ -146,3 +147,43 @@ def test_a_fresh_interpreter_sees_the_registries():
         "gymnasium.make('aqrr/PathPlanning-v0', scenario='random')"
     )
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
+# --- names and errors declared once ----------------------------------------------------------------------
+
+
+def _python_files():
+    return sorted((REPO / "aqrr").rglob("*.py"))
+
+
+def test_run_directory_file_names_are_spelled_only_in_rundir():
+    from aqrr.learning import rundir
+
+    names = {
+        v for k, v in vars(rundir).items() if k.isupper() and isinstance(v, str) and not k.startswith("_")
+    }
+    assert {"sweep.json", ".sweep-starts", "checkpoint.pt", "metrics.json"} <= names
+    found = []
+    for path in _python_files():
+        if path.name == "rundir.py" and path.parent.name == "learning":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Constant) and node.value in names:
+                found.append(f"{path.relative_to(REPO)}:{node.lineno} {node.value!r}")
+    assert not found, found
+
+
+def test_config_error_is_imported_from_aqrr_errors_only():
+    elsewhere = [
+        f"{path.relative_to(REPO)}:{node.lineno} from {node.module}"
+        for path in [
+            *_python_files(),
+            *sorted((REPO / "tests").glob("*.py")),
+            REPO / "notebooks" / "train.py",
+        ]
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.ImportFrom)
+        and node.module != "aqrr.errors"
+        and any(a.name == "ConfigError" for a in node.names)
+    ]
+    assert not elsewhere, elsewhere

@@ -7,10 +7,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from aqrr.evaluation.summary import per_training
 from aqrr.learning import variants
 from aqrr.learning.rundir import RunDir
-from aqrr.study import claims, report, summary, tables
-from aqrr.study.stats import per_training
+from aqrr.study.options import Options
+from aqrr.study.reproduction import claims, report, summary, tables
 from aqrr.world.scenarios import SCENARIOS, study_scenarios
 
 
@@ -82,9 +83,9 @@ def _study(aqrr_gain: float) -> dict:
 
 
 def test_claims_follow_the_numbers():
-    opt = report.Options(n_resamples=500)
+    opt = Options(n_resamples=500)
     # 2000 resamples: the smallest p is 2 / 2001, small enough to survive Holm over the 28 claims with one.
-    better = claims.claims(_study(aqrr_gain=1.0), report.Options(n_resamples=2000)).set_index("claim")
+    better = claims.claims(_study(aqrr_gain=1.0), Options(n_resamples=2000)).set_index("claim")
     verdict = better["verdict"]
     assert verdict["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "supported"
     # One batched wall-clock figure per variant cannot test per-training times, whichever is shorter.
@@ -111,7 +112,7 @@ def test_claims_follow_the_numbers():
 
 
 def test_ablation_and_improvement_tables():
-    opt = report.Options(n_resamples=300)
+    opt = Options(n_resamples=300)
     study = _study(aqrr_gain=1.0)
     imp = tables.improvement(study, opt).set_index(["scenario", "variant"])
     assert imp.loc[("fixed", "aqrr"), "ours_pct"] == pytest.approx(20.0, abs=0.5)
@@ -126,7 +127,7 @@ def test_ablation_and_improvement_tables():
 
 
 def test_summary_says_where_ours_and_the_papers_part():
-    opt = report.Options(n_resamples=300)
+    opt = Options(n_resamples=300)
     study = _study(aqrr_gain=1.0)
     results = {s: tables.paper_comparison(study, s, opt) for s in study_scenarios()}
     lines = summary.summary(results, tables.ablation(study, opt))
@@ -177,7 +178,7 @@ def test_greedy_evaluation_gives_the_ratio_to_the_goal_centre_and_to_the_goal_di
             "random", "ddqn", Path("."), {}, {}, _episodes(2, 1, *[lambda a, e: 1] * 2), ev
         )
     }
-    row = tables.greedy_evaluation(study, report.Options(n_resamples=200)).iloc[0]
+    row = tables.greedy_evaluation(study, Options(n_resamples=200)).iloc[0]
     assert (row["maps"], row["episodes"]) == (2, 4)
     assert row["success_rate"].value == 0.75 and row["collision_rate"].value == 0.25
     assert row["disc_ratio_median"].value == pytest.approx(1.2)  # median of 1.1, 1.2, 1.2
@@ -229,7 +230,9 @@ def test_a_scenario_and_a_variant_registered_later_appear_in_the_report(tmp_path
     study = report.load_study(runs)
     # In registry order: the new variant after every other.
     assert list(study) == [(s, v) for s in ("fixed", "maze") for v in ("ddqn", "aqrr", "wide")]
-    readme = report.write_report(runs, tmp_path / "reports", report.Options(n_resamples=50), render=False)
+    readme = report.write_reproduction_report(
+        runs, tmp_path / "reports", Options(n_resamples=50), render=False
+    )
     out = tmp_path / "reports"
 
     # Its own results table, with our columns and none of the paper's (the paper has no table of it).

@@ -1,6 +1,6 @@
-"""The sensitivity study: its questions' SPECs (aqrr.study.questions), the answers' tests on per-training
-frames whose effects are known (aqrr.study.answers), and the pipeline's lists. The report written from real
-cells is the smoke pipeline's (tests/test_smoke.py)."""
+"""The sensitivity study: its questions' SPECs (aqrr.study.sensitivity.questions), the answers' tests on
+per-training frames whose effects are known (aqrr.study.sensitivity.answers), and the pipeline's lists. The
+report written from real cells is the smoke pipeline's (tests/test_smoke.py)."""
 
 import subprocess
 import sys
@@ -11,12 +11,13 @@ import pandas as pd
 import pytest
 import yaml
 
-from aqrr.commands.sweep_spec import load_spec
 from aqrr.errors import ConfigError
 from aqrr.learning import variants
-from aqrr.study import answers, paired, questions, sensitivity, sensitivity_report
-from aqrr.study.questions import QUESTIONS, REFERENCE, cell_of, spec, sweeps
-from aqrr.study.tables import Options
+from aqrr.study import paired
+from aqrr.study.options import Options
+from aqrr.study.sensitivity import answers, cells, questions, report
+from aqrr.study.sensitivity.questions import QUESTIONS, REFERENCE, cell_of, spec, sweeps
+from aqrr.sweep.spec import load_spec
 
 REPO = Path(__file__).resolve().parent.parent
 PARAMS = yaml.safe_load((REPO / "params.yaml").read_text())
@@ -40,9 +41,9 @@ def test_the_pipeline_lists_every_sweep_and_the_report_reads_them_all():
 
 
 def test_every_sweep_spec_is_valid_and_every_arm_has_exactly_one_cell(tmp_path):
-    cells = _specs(tmp_path)
-    where = {(sw, c.name): c for sw, cs in cells.items() for c in cs}
-    assert len(where) == sum(map(len, cells.values()))  # no cell twice
+    specs = _specs(tmp_path)
+    where = {(sw, c.name): c for sw, cs in specs.items() for c in cs}
+    assert len(where) == sum(map(len, specs.values()))  # no cell twice
     n = PARAMS["sensitivity"]["seeds"]
     for q in QUESTIONS.values():
         for arm in q.arms:
@@ -59,13 +60,13 @@ def test_every_sweep_spec_is_valid_and_every_arm_has_exactly_one_cell(tmp_path):
                         assert getattr(c.config, k) == v, (c.name, k)
                 assert c.config.eps_decay_episodes == PARAMS["config"]["eps_decay_episodes"] * arm.budget
     # Reference cells are each variant at the protocol, shared by every question that shows it.
-    ref = {c.name: c for c in cells[REFERENCE]}
+    ref = {c.name: c for c in specs[REFERENCE]}
     assert ref["fixed-ddqn"].config == variants.preset("ddqn").replace(**PARAMS["config"], episodes=100)
     assert (
         ref["random-ddqn"].seeds == tuple(range(n)) and ref["random-ddqn"].eval_maps == PARAMS["eval"]["maps"]
     )
     assert ref["fixed-ddqn"].eval_maps is None  # one map
-    blocked = cells["blocked"]
+    blocked = specs["blocked"]
     assert {c.variant for c in blocked} == set(variants.study_variants())
     assert {len(c.seeds) for c in blocked} == {PARAMS["sensitivity"]["blocked_seeds"]}
 
@@ -101,9 +102,9 @@ def test_a_smoke_size_spec_shrinks_only_the_sizes(tmp_path):
         **PARAMS,
         "sensitivity": {**PARAMS["sensitivity"], "seeds": 2, "episodes": 3, "blocked_seeds": 2},
     }
-    cells = _specs(tmp_path, small)
-    assert {len(c.seeds) for cs in cells.values() for c in cs} == {2}
-    assert {c.config.episodes for c in cells["budget"]} == {9}  # the 100-episode arms are reference cells
+    specs = _specs(tmp_path, small)
+    assert {len(c.seeds) for cs in specs.values() for c in cs} == {2}
+    assert {c.config.episodes for c in specs["budget"]} == {9}  # the 100-episode arms are reference cells
 
 
 def test_a_bad_sweep_name_or_params_is_one_line(tmp_path):
@@ -113,7 +114,7 @@ def test_a_bad_sweep_name_or_params_is_one_line(tmp_path):
         spec("horizon", {"config": {}})
     out = tmp_path / "x.yaml"
     r = subprocess.run(
-        [sys.executable, "-m", "aqrr.study.questions", "nope", "--out", str(out)],
+        [sys.executable, "-m", "aqrr.study.sensitivity.questions", "nope", "--out", str(out)],
         capture_output=True,
         text=True,
         cwd=REPO,
@@ -128,21 +129,21 @@ def test_a_bad_sweep_name_or_params_is_one_line(tmp_path):
 def _frame(mean: float, rng, metric_noise=0.001) -> pd.DataFrame:
     """A per-training frame of SEEDS seeds whose every measure is `mean` plus small noise."""
     noise = rng.normal(0, metric_noise, SEEDS)
-    cols = {m: mean + noise for m in sensitivity.METRICS}
+    cols = {m: mean + noise for m in cells.METRICS}
     return pd.DataFrame(cols, index=pd.Index(range(SEEDS), name="seed"))
 
 
-def _sens(effects: dict[tuple[str, str], float], default: float = 1.0) -> sensitivity.Sensitivity:
+def _sens(effects: dict[tuple[str, str], float], default: float = 1.0) -> cells.Sensitivity:
     """Every declared cell at `default`, except the (sweep, cell name) keys of `effects`."""
     rng = np.random.default_rng(0)
-    cells = {}
+    frames = {}
     for q in QUESTIONS.values():
         for a in q.arms:
             for s in q.scenarios:
                 key = cell_of(q, a, s)
-                cells[key] = _frame(effects.get(key, default), rng)
-    times = {k: {"cell_s": 60.0, "started": 0.0, "finished": 30.0 * (i + 1)} for i, k in enumerate(cells)}
-    return sensitivity.Sensitivity(cells, times, Options(n_resamples=400))
+                frames[key] = _frame(effects.get(key, default), rng)
+    times = {k: {"cell_s": 60.0, "started": 0.0, "finished": 30.0 * (i + 1)} for i, k in enumerate(frames)}
+    return cells.Sensitivity(frames, times, Options(n_resamples=400))
 
 
 def test_horizon_a_longer_gamma_that_matches_redistribution_is_no_difference_or_supported():
@@ -202,12 +203,12 @@ def test_every_answer_runs_and_every_table_and_figure_is_made():
     for name, q in QUESTIONS.items():
         a = answers.ANSWERS[name](sens)
         assert set(a.verdicts) == set(q.scenarios) and set(a.verdicts.values()) <= set(answers.VERDICTS)
-        df = sensitivity.table(sens, q)
+        df = cells.table(sens, q)
         assert len(df) == len(q.arms) * len(q.scenarios)
-        assert sensitivity.table_markdown(df, q).count("\n") == len(df) + 1
+        assert cells.table_markdown(df, q).count("\n") == len(df) + 1
         import matplotlib.pyplot as plt
 
-        plt.close(sensitivity.figure(sens, q))
+        plt.close(cells.figure(sens, q))
     p = paired.difference(
         sens.cells[(REFERENCE, "fixed-aqrr")]["success"], sens.cells[(REFERENCE, "fixed-ddqn")]["success"]
     )
@@ -219,19 +220,34 @@ def test_a_row_is_compared_with_ddqn_at_the_same_swept_value_where_there_is_one(
     eff = {("budget", "fixed-ddqn-budget=3x"): 0.9, ("budget", "fixed-aqrr-budget=3x"): 1.05}
     eff[("selection", "fixed-prio_only-top_h=0.25")] = 1.2
     sens = _sens(eff)
-    rows = sensitivity.table(sens, QUESTIONS["budget"]).set_index(["scenario", "series", "level"])
+    rows = cells.table(sens, QUESTIONS["budget"]).set_index(["scenario", "series", "level"])
     assert rows.loc[("fixed", "AQRR-DDQN", "300 episodes"), "vs_ddqn"] == pytest.approx(0.15, abs=0.003)
     assert rows.loc[("fixed", "AQRR-DDQN", "100 episodes"), "vs_ddqn"] == pytest.approx(0.0, abs=0.003)
     # selection trains no DDQN: its rows are compared with DDQN at the protocol
-    rows = sensitivity.table(sens, QUESTIONS["selection"]).set_index(["scenario", "level"])
+    rows = cells.table(sens, QUESTIONS["selection"]).set_index(["scenario", "level"])
     assert rows.loc[("fixed", "h = 0.25"), "vs_ddqn"] == pytest.approx(0.2, abs=0.003)
 
 
 def test_timing_sums_cells_and_spans_each_sweep():
     sens = _sens({})
-    rows = {r["sweep"]: r for r in sensitivity_report.timing(sens)}
+    rows = {r["sweep"]: r for r in report.timing(sens)}
     n_ref = sum(1 for k in sens.cells if k[0] == REFERENCE)
     assert rows[REFERENCE]["cells"] == n_ref and rows[REFERENCE]["cell_min"] == pytest.approx(n_ref)
     last = max(30.0 * (i + 1) for i, k in enumerate(sens.cells) if k[0] == REFERENCE)
     assert rows[REFERENCE]["wall_min"] == pytest.approx(last / 60)  # every cell started at 0
     assert rows["all"]["cells"] == len(sens.cells)
+
+
+def test_the_report_has_a_section_a_table_and_a_figure_per_question(tmp_path, monkeypatch):
+    sens = _sens({(REFERENCE, f"{s}-aqrr"): 1.2 for s in ("fixed", "random")})
+    monkeypatch.setattr(cells, "load", lambda runs, opt: sens)
+    path = report.write_sensitivity_report(tmp_path / "runs", tmp_path, sens.opt)
+    assert path == tmp_path / f"{report.FOLDER}.md"
+    text = path.read_text()
+    n_tests = sum(len(q.scenarios) for q in QUESTIONS.values())
+    assert f"{n_tests} tests are made" in text
+    closing = text[text.index("## What explains") : text.index("<a id=")]
+    for name, q in QUESTIONS.items():
+        assert f"## {q.title}" in text and f"[{name}](#{name})" in closing
+        for kind, ext in (("tables", "csv"), ("tables", "md"), ("figures", "png")):
+            assert (tmp_path / report.FOLDER / kind / f"{name}.{ext}").is_file()

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from aqrr.commands import smoke
-from aqrr.study.questions import QUESTIONS
+from aqrr.study.sensitivity.questions import QUESTIONS
 
 
 def test_smoke_params_merge_sizes_only():

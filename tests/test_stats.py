@@ -1,8 +1,9 @@
-"""Closed-form checks of the interval estimates in aqrr.study.stats."""
+"""Closed-form checks of the interval estimates in aqrr.study.stats and aqrr.evaluation.summary."""
 
 import numpy as np
 import pytest
 
+from aqrr.evaluation import summary
 from aqrr.study import stats
 
 
@@ -109,7 +110,7 @@ def test_ratio_ci():
 
 def test_mean_band():
     x = np.array([[0.0, 1.0, 2.0], [2.0, 3.0, 4.0]])
-    mean, low, high = stats.mean_band(x)
+    mean, low, high = summary.mean_band(x)
     np.testing.assert_allclose(mean, [1.0, 2.0, 3.0])
     assert np.all(low <= mean) and np.all(mean <= high)
     assert np.all(low >= x.min(axis=0)) and np.all(high <= x.max(axis=0))

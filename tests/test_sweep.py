@@ -26,15 +26,17 @@ import pytest
 import torch
 import yaml
 
+from aqrr.bench.sweep import idle_times
+from aqrr.bench.sweep import main as bench_main
 from aqrr.commands.cli import main
-from aqrr.commands.sweep import MARKER, cell_state, run_cell
-from aqrr.commands.sweep_bench import idle_times
-from aqrr.commands.sweep_bench import main as bench_main
-from aqrr.commands.sweep_spec import load_spec, parse_spec
+from aqrr.evaluation.greedy import evaluate
 from aqrr.learning import loop
-from aqrr.learning.loop import StoppedEarly, train
+from aqrr.learning.loop import StoppedEarly
 from aqrr.learning.rundir import EVAL, EVAL_PATHS, TRAINING_FILES, RunDir
-from aqrr.study.evaluate import evaluate
+from aqrr.learning.rundir import SWEEP_MARKER as MARKER
+from aqrr.learning.training import train
+from aqrr.sweep.cell import cell_state, run_cell
+from aqrr.sweep.spec import load_spec, parse_spec
 from aqrr.world import ENV_ID
 from aqrr.world.scenarios import SCENARIOS
 
@@ -157,8 +159,10 @@ BAD_SPECS = [
     (CELL.replace("fixed", "maze") % "", "unknown scenario 'maze'"),
     (CELL % ", set: {colour: red}", "unknown config field 'colour'"),
     (CELL % ", set: {top_h: 1.5}", "top_h"),
-    (CELL % ", set: {gamma: fast}", "cannot read 'fast' as float"),
-    (CELL % ", set: {hidden: [64, x]}", "expected a list of integers"),
+    (CELL % ", set: {gamma: fast}", "gamma: cannot read 'fast' as a number"),
+    (CELL % ", set: {hidden: [64, x]}", "hidden: cannot read [64, 'x'] as comma-separated ints"),
+    (CELL % ", set: {gamma: null}", "gamma: cannot read null as a number"),
+    (CELL % ", set: {target_cache: maybe}", "target_cache: cannot read 'maybe' as true or false"),
     (CELL % ", set: {episodes: 5}", "not under `set:`"),
     (CELL % ", colour: red", "unknown key(s) colour"),
     (CELL % ", eval: {maps: 5}", "has one map"),
@@ -297,6 +301,23 @@ def test_a_cells_files_do_not_depend_on_its_torch_threads(tmp_path, reference):
     (cell,) = parse_spec({"cells": [B]})
     run_cell(cell, tmp_path / "b", threads=2)
     assert_same_cell(tmp_path / "b", reference(B))
+
+
+def test_a_cell_imports_nothing_of_aqrr_study(tmp_path):
+    """A sweep stage depends on aqrr/world, learning, evaluation and sweep only: a cell run, imports and all,
+    must not reach aqrr.study (else editing the reports would not rerun a stage whose code it ran)."""
+    cell = {"name": "c", "variant": "ddqn", "scenario": "random", "seeds": 1, "episodes": 1, "set": SMALL}
+    code = (
+        "import sys, aqrr.sweep.executor\n"
+        "from aqrr.sweep.cell import run_cell\n"
+        "from aqrr.sweep.spec import parse_spec\n"
+        f"cell = dict({cell!r}, eval={{'maps': 2}})\n"
+        f"run_cell(parse_spec({{'cells': [cell]}})[0], {str(tmp_path / 'c')!r}, threads=1)\n"
+        "print(sorted(m for m in sys.modules if m.startswith('aqrr.study')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+    assert (tmp_path / "c" / MARKER).is_file()
 
 
 # --- on Ray ----------------------------------------------------------------------------------------------

@@ -11,9 +11,9 @@ from aqrr.commands.cli import _parse_overrides
 from aqrr.errors import ConfigError
 from aqrr.learning.config import Config
 from aqrr.learning.learner import Learner
-from aqrr.learning.loop import train
 from aqrr.learning.replay import Replay
 from aqrr.learning.staging import EpisodeStager
+from aqrr.learning.training import train
 from aqrr.learning.variants import preset
 from aqrr.world.env import DIAGONAL, PathPlanningVectorEnv
 

@@ -1,5 +1,7 @@
-"""The training loop end to end on the path-planning env: presets, seeds, resume, bad input, divergence."""
+"""The training loop end to end on the path-planning env: presets, seeds, resume, bad input, divergence,
+worker processes, and the entry point's module layout."""
 
+import ast
 import collections
 import json
 import os
@@ -15,12 +17,14 @@ import pytest
 import torch
 
 from aqrr.commands.cli import main
-from aqrr.learning.config import ConfigError
+from aqrr.errors import ConfigError
+from aqrr.evaluation.greedy import evaluate
 from aqrr.learning.learner import TrainingDiverged
-from aqrr.learning.loop import StoppedEarly, train
+from aqrr.learning.loop import StoppedEarly
+from aqrr.learning.rundir import RunDir
+from aqrr.learning.training import train
 from aqrr.learning.variants import PRESETS, preset
-from aqrr.learning.workers import stop_worker_server
-from aqrr.study.evaluate import evaluate
+from aqrr.learning.workers import UNGUARDED_MAIN, stop_worker_server
 from aqrr.world.scenarios import SCENARIOS
 
 SMALL = {"learning_starts": 64, "batch_size": 32, "buffer_size": 2000, "target_sync": 20}
@@ -114,7 +118,7 @@ import sys
 import torch
 torch.set_num_threads(1)
 from aqrr.learning.variants import preset
-from aqrr.learning.loop import train
+from aqrr.learning.training import train
 cfg = preset("aqrr").replace(episodes=20, checkpoint_every=2, **{small!r})
 train(cfg, [0, 1, 2], scenario="random", out=sys.argv[1], progress=False, resume=sys.argv[2] == "1")
 """
@@ -261,7 +265,7 @@ def test_workers_split_the_seeds_and_change_no_result(tmp_path):
     seeds = [0, 1, 2, 5, 7]
     kw = dict(scenario="random", progress=False, trace_seeds=[1, 7], trace_episodes=[0, 7])
     one = train(cfg, seeds, out=tmp_path / "one", **kw)
-    two = train(cfg, seeds, out=tmp_path / "two", workers=2, **kw)
+    two = train(cfg, seeds, out=tmp_path / "two", workers=2, keep_checkpoint=True, **kw)
     assert _no_wall(one.episodes).equals(_no_wall(two.episodes))
     assert all(torch.equal(p, q) for p, q in zip(one.weights, two.weights, strict=True))
     assert one.traces == two.traces and len(two.traces) == 4
@@ -301,7 +305,7 @@ def _two_workers_on_a_failing_env(env_id: str, timeout: int) -> subprocess.Compl
     process with two workers; its stdout is the RuntimeError's message."""
     code = (
         "from aqrr.learning.variants import preset\n"
-        "from aqrr.learning.loop import train\n"
+        "from aqrr.learning.training import train\n"
         "try:\n"
         "    train(preset('ddqn').replace(episodes=100_000), [0, 1],"
         f" env_id='crashing_env:{env_id}', progress=False, workers=2)\n"
@@ -328,7 +332,7 @@ def test_a_failing_worker_leaves_no_leaked_semaphore_behind():
     the semaphore tqdm had made in it."""
     code = (
         "from aqrr.learning.variants import preset\n"
-        "from aqrr.learning.learner import TrainingDiverged\nfrom aqrr.learning.loop import train\n"
+        "from aqrr.learning.learner import TrainingDiverged\nfrom aqrr.learning.training import train\n"
         "cfg = preset('ddqn').replace(lr=1e12, episodes=50, learning_starts=32, batch_size=32,"
         " max_episode_steps=100)\n"
         "try:\n"
@@ -409,9 +413,9 @@ def test_a_rejected_resume_with_workers_leaves_the_run_as_it_was(tmp_path):
 
 def test_a_fresh_run_replaces_the_checkpoints_an_earlier_run_left(tmp_path):
     cfg = preset("ddqn").replace(episodes=1, **SMALL)
-    train(cfg, [0, 1], out=tmp_path, progress=False, workers=2)
+    train(cfg, [0, 1], out=tmp_path, progress=False, workers=2, keep_checkpoint=True)
     assert (tmp_path / "shards").exists()
-    fresh = train(cfg, [0, 1], out=tmp_path, progress=False)  # fresh, one worker: the shards are stale
+    fresh = train(cfg, [0, 1], out=tmp_path, progress=False, keep_checkpoint=True)  # the shards are stale
     assert not (tmp_path / "shards").exists()
     resumed = train(cfg, [0, 1], out=tmp_path, progress=False, resume=True)  # this run's, with one worker
     assert _no_wall(resumed.episodes).equals(_no_wall(fresh.episodes))
@@ -431,3 +435,129 @@ def test_stop_worker_server_stops_both_helpers_and_workers_start_again():
     again = train(cfg, [0, 1], progress=False, workers=2)
     assert _no_wall(first.episodes).equals(_no_wall(again.episodes))
     stop_worker_server()
+
+
+def test_a_finished_run_removes_its_checkpoints_unless_asked_to_keep_them(tmp_path, capsys):
+    sets = [x for k, v in {**SMALL, "checkpoint_every": 1}.items() for x in ("--set", f"{k}={v}")]
+    for workers in (1, 2):
+        for keep in (False, True):
+            out = tmp_path / f"{workers}-{keep}"
+            args = ["train", "--variant", "ddqn", "--episodes", "2", "--seeds", "2", "--out", str(out)]
+            args += ["--workers", str(workers), "--quiet", *sets, *(["--keep-checkpoint"] if keep else [])]
+            assert main(args) == 0
+            assert RunDir(out).is_trained()
+            shards = len(RunDir(out).checkpointed_shards())
+            assert (out / "checkpoint.pt").exists() == (keep and workers == 1), (workers, keep)
+            assert shards == (2 if keep and workers == 2 else 0), (workers, keep)
+    capsys.readouterr()
+    # Cut short by max_steps, a run has episodes left to resume: its checkpoint stays.
+    cfg = preset("ddqn").replace(episodes=1000, **SMALL)
+    train(cfg, [0], out=tmp_path / "cut", progress=False, max_steps=50)
+    assert (tmp_path / "cut" / "checkpoint.pt").exists()
+
+
+def _imports(path: Path, package: str) -> set[str]:
+    """The modules of `package` that the file imports, at module level or inside functions alike."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:  # relative: from the package itself
+                base = ".".join([package, *filter(None, [base])])
+            found |= {base} | {f"{base}.{a.name}" for a in node.names}
+    return {m.removeprefix(package + ".") for m in found if m.startswith(package + ".")}
+
+
+def test_the_learning_modules_import_one_way():
+    """No cycle among aqrr/learning's modules: the entry point (training) dispatches to the loop and to the
+    workers, the workers run the loop, and the loop imports neither."""
+    pkg = Path(__file__).resolve().parent.parent / "aqrr" / "learning"
+    names = {p.stem for p in pkg.glob("*.py")} - {"__init__"}
+    graph = {n: (_imports(pkg / f"{n}.py", "aqrr.learning") & names) - {n} for n in names}
+
+    def reach(start: str) -> set[str]:
+        seen, todo = set(), [start]
+        while todo:
+            for m in graph[todo.pop()] - seen:
+                seen.add(m)
+                todo.append(m)
+        return seen
+
+    assert [n for n in sorted(graph) if n in reach(n)] == []
+    assert {"loop", "workers"} <= graph["training"] and "loop" in graph["workers"]
+    assert not {"training", "workers"} & reach("loop")
+
+
+def _session(sid: int) -> list[int]:
+    """The living processes of session `sid` (zombies are dead: they only wait to be reaped)."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # ended meanwhile
+            continue
+        if int(fields[3]) == sid and fields[0] != "Z":
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_killing_the_parent_ends_its_workers_and_their_helpers(tmp_path):
+    """`aqrr train --workers 2` killed with SIGKILL mid-training: its workers, the forkserver and the
+    resource tracker must end too (they used to train on, then block for good), and multiprocessing's temp
+    dir must go."""
+    tmp, out = tmp_path / "tmp", tmp_path / "run"
+    tmp.mkdir()
+    cmd = [sys.executable, "-m", "aqrr.commands.cli", "train", "--seeds", "4", "--episodes", "1000"]
+    cmd += ["--workers", "2", "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, start_new_session=True, env={**os.environ, "TMPDIR": str(tmp)})
+    try:
+        deadline = time.monotonic() + 240
+        while not all((out / "shards" / k / "config.json").exists() for k in "01"):
+            assert proc.poll() is None and time.monotonic() < deadline, "the workers never started"
+            time.sleep(0.1)
+        time.sleep(1.0)  # into the training
+        assert len(_session(proc.pid)) >= 5  # the parent, two workers, the forkserver, the resource tracker
+        assert list(tmp.glob("pymp-*"))
+        proc.kill()
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while _session(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _session(proc.pid) == []
+        assert list(tmp.glob("pymp-*")) == []
+        assert not (out / "metrics.json").exists()
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait(timeout=10)
+
+
+_UNGUARDED_SCRIPT = """
+import aqrr
+from aqrr.learning.variants import preset
+print("top level", flush=True)
+aqrr.train(preset("ddqn").replace(episodes=1, **{small!r}), [0, 1], progress=False, workers=2)
+print("trained", flush=True)
+"""
+
+
+def test_workers_asked_for_by_a_script_without_a_main_guard_fail_in_one_line(tmp_path):
+    """Each worker imports the script again; without the guard it used to train too, then fail to start
+    workers of its own, and the parent said only that its workers had died."""
+    script = tmp_path / "unguarded.py"
+    script.write_text(_UNGUARDED_SCRIPT.format(small=SMALL))
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1
+    assert out.stderr.strip().splitlines()[-1] == f"aqrr.errors.ConfigError: {UNGUARDED_MAIN}", out.stderr
+    assert "died" not in out.stderr and "RuntimeError" not in out.stderr and "leaked" not in out.stderr
+    assert "trained" not in out.stdout
+    guarded = script.read_text().replace("\naqrr.train(", '\nif __name__ == "__main__":\n    aqrr.train(')
+    script.write_text(guarded.replace('print("trained"', '    print("trained"'))
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.count("trained") == 1, out.stderr

@@ -9,13 +9,16 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from aqrr.evaluation import summary
 from aqrr.learning import variants
-from aqrr.study import claims, difficulty, paired, report, stats, tables, trainings
+from aqrr.study import paired, trainings
+from aqrr.study.options import Options
+from aqrr.study.reproduction import claims, difficulty, report, tables
 from aqrr.world import maps
 from aqrr.world.scenarios import SCENARIOS, Scenario, study_scenarios
 
 REPO = Path(__file__).resolve().parents[1]
-OPT = report.Options(n_resamples=999)
+OPT = Options(n_resamples=999)
 N = 20  # seeds of the hand-made comparisons
 
 
@@ -137,7 +140,7 @@ def _study(aqrr_gain: float) -> dict:
 
 
 def test_the_time_claims_are_not_testable_here_and_their_analogue_is():
-    cl = claims.claims(_study(aqrr_gain=1.0), report.Options(n_resamples=200)).set_index("claim")
+    cl = claims.claims(_study(aqrr_gain=1.0), Options(n_resamples=200)).set_index("claim")
     time_rows = cl[cl.index.str.contains("shortest average time \\(|shortens the average time")]
     assert len(time_rows) == 4 and set(time_rows.verdict) == {"not testable here"}
     assert time_rows.evidence.str.contains("one batched wall-clock figure per variant").all()
@@ -173,12 +176,12 @@ def test_success_conditioned_steps():
     assert pt.loc[0, "average_steps"] == 45.0 and pt.loc[0, "success_steps"] == 70.0
     assert pt.loc[0, "success"] == 0.5 and pt.loc[0, "successes"] == 2
     assert np.isnan(pt.loc[1, "success_steps"]) and pt.loc[1, "successes"] == 0
-    # The existing columns are stats.per_training's, value for value.
-    old = stats.per_training(ep, last=4)
+    # The existing columns are summary.per_training's, value for value.
+    old = summary.per_training(ep, last=4)
     pd.testing.assert_frame_equal(pt[list(old.columns)], old)
     # Table 2's cell counts the trainings with a value: one here, kept without an interval.
     run = report.Run("fixed", variants.BASELINE, Path("."), {}, {"wall_time_per_training_s": 1.0}, ep)
-    t2 = tables.paper_comparison({("fixed", variants.BASELINE): run}, "fixed", report.Options(last=4))
+    t2 = tables.paper_comparison({("fixed", variants.BASELINE): run}, "fixed", Options(last=4))
     row = t2.set_index(["metric", "variant"]).loc[("success_steps", variants.BASELINE)]
     assert (row["ours"], row["n"]) == (70.0, 1) and np.isnan(row["ci_low"]) and np.isnan(row["paper"])
     assert "70.000 (n = 1)" in tables.paper_comparison_markdown(t2)
@@ -216,7 +219,7 @@ def test_bootstrap_p_by_hand():
 
 
 def test_claims_table_marks_which_verdicts_survive_holm():
-    cl = claims.claims(_study(aqrr_gain=1.0), report.Options(n_resamples=200))
+    cl = claims.claims(_study(aqrr_gain=1.0), Options(n_resamples=200))
     tested = cl["p_value"].notna()
     np.testing.assert_allclose(cl.loc[tested, "holm_p"], paired.holm(cl.loc[tested, "p_value"]))
     rejecting = cl["verdict"].isin(claims.REJECTING) & tested
@@ -273,7 +276,7 @@ def test_greedy_by_detour_pairs_the_method_with_the_baseline_per_bin(monkeypatch
     summary = difficulty.detour_summary(study).iloc[0]
     assert summary["maps"] == 3 and summary["mean_detour"] == pytest.approx((1.0 + 1.02 + 1.5) / 3)
     assert summary["unblocked_share"] == pytest.approx(1 / 3)
-    per, diffs = difficulty.greedy_by_detour(study, report.Options(n_resamples=200))
+    per, diffs = difficulty.greedy_by_detour(study, Options(n_resamples=200))
     diffs = diffs.set_index("detour")
     # Bin by bin: the success-rate differences per seed are (0, 0, 0), (1, 0, 1) and (1, 1, 1).
     assert diffs.loc["< 1.01", "success_rate_diff"].value == 0.0
@@ -294,7 +297,7 @@ def _metric(scenario: str, variant: str, key: str) -> float:
 
 
 def test_three_committed_numbers_match_the_committed_metrics():
-    # The train stages write metrics/*.json (means over seeds of stats.per_training); the report's tables
+    # The train stages write metrics/*.json (means over seeds of summary.per_training); the report's tables
     # must keep giving those same means, whatever columns and rows they gain.
     t2 = pd.read_csv(REPO / "reports" / "tables" / "table2_fixed.csv").set_index(["metric", "variant"])
     assert t2.loc[("average_return", "aqrr"), "ours"] == pytest.approx(

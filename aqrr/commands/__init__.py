@@ -1,1 +1,1 @@
-"""The command line (`aqrr ...`) and the commands behind it: bench, envbench, cartpole, smoke."""
+"""The command line (`aqrr ...`) and the commands behind it: cartpole, smoke (the benchmarks: aqrr.bench)."""

@@ -64,8 +64,8 @@ def solve_cartpole(
     Each worker runs one torch thread, as the documented results were measured: float sums may round
     differently with more, and CartPole's final weights are sensitive to that. `episodes` overrides the
     budget's 500 (for a quick check of the plumbing; the verdict then says little)."""
-    from aqrr.learning.config import ConfigError
-    from aqrr.learning.loop import train
+    from aqrr.errors import ConfigError
+    from aqrr.learning.training import train
 
     if seeds < 1 or workers < 1 or (episodes is not None and episodes < 1):
         raise ConfigError(f"seeds, episodes and workers must be > 0, got {seeds}, {episodes}, {workers}")

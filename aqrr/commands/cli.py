@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from aqrr.learning.config import ConfigError
+from aqrr.errors import ConfigError
 from aqrr.learning.variants import PRESETS, preset
 
 
@@ -36,37 +36,25 @@ def _override(text: str) -> tuple[str, str]:
     return key, value
 
 
-def _parse_overrides(cfg, pairs):
-    """--set gamma=0.9 --set hidden=64,64: values are parsed by the declared type of the config field."""
-    import dataclasses
-
-    types = {f.name: str(f.type) for f in dataclasses.fields(cfg)}
-    out = {}
+def _parse_overrides(cfg, pairs, given: dict | None = None):
+    """`cfg` with --set FIELD=VALUE pairs read by Config.parse_value. A field set twice, by two --set or by
+    a --set and a flag (`given`: field -> how the flag spelled it), is refused: neither may win silently."""
+    given = dict(given or {})
+    values = {}
     for key, value in pairs:
-        if key not in types:
-            raise ConfigError(f"unknown config field {key!r}; fields: {', '.join(types)}")
-        kind = types[key]
-        try:
-            if kind == "bool":
-                if value.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError
-                out[key] = value.lower() in ("true", "1")
-            elif kind == "int":
-                out[key] = int(value)
-            elif kind == "int | None":
-                out[key] = None if value.lower() == "none" else int(value)
-            elif kind == "float":
-                out[key] = float(value)
-            elif kind.startswith("tuple"):
-                out[key] = tuple(int(v) for v in value.split(","))
-            else:
-                out[key] = value
-        except ValueError:
-            shown = {"int | None": "an int or none"}.get(
-                kind, "comma-separated ints" if kind.startswith("tuple") else kind
+        if key in given:
+            raise ConfigError(
+                f"{key} is given twice, as {given[key]} and as --set {key}={value}; give it once"
             )
-            raise ConfigError(f"{key}: cannot read {value!r} as {shown}") from None
-    return cfg.replace(**out)
+        given[key] = f"--set {key}={value}"
+        values[key] = value
+    return cfg.with_values(values)
+
+
+def _scenarios() -> str:
+    from aqrr.world.scenarios import SCENARIOS
+
+    return ", ".join(SCENARIOS)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -75,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="AQRR-DDQN reproduction: train the DDQN family as a batch of seeds, evaluate greedily, "
         "run grids of trainings on Ray, benchmark, show ddqn solving CartPole-v1. Variants: "
         + ", ".join(PRESETS)
-        + ".",
+        + f"; scenarios: {_scenarios()}. See README.md.",
     )
     parser.add_argument(
         "--threads",
@@ -94,14 +82,13 @@ def _add_train(sub) -> None:
     p = sub.add_parser(
         "train",
         help="train one variant on one scenario, all seeds at once",
-        description="Train --seeds N seeds (--seed-offset .. --seed-offset + N - 1) of one variant in "
-        "lockstep. Writes config.json, episodes.parquet, weights.pt, checkpoint.pt, traces.json and "
-        "metrics.json into --out; a fresh run (no --resume) replaces the checkpoints an earlier run left "
-        "there. With --workers N the seeds are split over N processes, each with its run directory and "
-        "checkpoint under --out/shards/; the result is the same for any N.",
+        description="Train --seeds N seeds of one variant in lockstep into the run directory --out. "
+        "--set FIELD=VALUE overrides a config field (once each); --workers splits the seeds over processes "
+        "and --resume continues a killed run, with the same result either way. See README.md and "
+        "docs/learner.md.",
     )
     p.add_argument("--variant", default="aqrr", help=f"preset: {', '.join(PRESETS)} (default aqrr)")
-    p.add_argument("--scenario", default="fixed", help="fixed or random (default fixed)")
+    p.add_argument("--scenario", default="fixed", help=f"{_scenarios()} (default fixed)")
     p.add_argument(
         "--seeds", type=_positive, default=1, help="number of seeds, from --seed-offset on (default 1)"
     )
@@ -115,6 +102,11 @@ def _add_train(sub) -> None:
         "--resume",
         action="store_true",
         help="continue from the checkpoint(s) in --out if there are any (same --workers as before)",
+    )
+    p.add_argument(
+        "--keep-checkpoint",
+        action="store_true",
+        help="keep the checkpoint(s) of a finished run (by default removed: there is nothing left to resume)",
     )
     p.add_argument(
         "--workers",
@@ -153,17 +145,17 @@ def _add_evaluate(sub) -> None:
     p = sub.add_parser(
         "evaluate",
         help="greedy evaluation of a trained run",
-        description="Run every seed's greedy policy of a run on the fixed map or on held-out "
-        "random maps (seeds 2**31 + i, disjoint from training maps). Prints a summary; "
-        "--out writes the per-(seed, map) table as CSV or parquet.",
+        description="Run every seed's greedy policy of a run on its scenario's map, or on held-out maps "
+        "(never training maps) of a scenario that draws them. Prints a summary; --out writes the "
+        "per-(seed, map) table as CSV or parquet. See README.md.",
     )
     p.add_argument("run", type=Path, help="run directory written by `aqrr train`")
-    p.add_argument("--scenario", default=None, help="fixed or random (default: the run's)")
+    p.add_argument("--scenario", default=None, help=f"{_scenarios()} (default: the run's)")
     p.add_argument(
         "--maps",
         type=_positive,
         default=None,
-        help="held-out random maps, for the random scenario only (default 100)",
+        help="held-out maps, for a scenario that draws maps only (default 100)",
     )
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.add_argument("--out", type=Path, default=None, help="write the table here (.csv or .parquet)")
@@ -174,16 +166,10 @@ def _add_sweep(sub) -> None:
     p = sub.add_parser(
         "sweep",
         help="a SPEC's grid of trainings as Ray tasks, on this machine or a cluster",
-        description="Run every cell of SPEC (a YAML file: docs/sweep.md) as one Ray task: `aqrr train` of "
-        "all its seeds at once plus `aqrr evaluate`, written to DIR/<name>/ with the files those write (the "
-        "checkpoints removed once done), then DIR/<name>/sweep.json, the marker of a finished cell. The SPEC "
-        "is checked whole before anything starts. A rerun keeps finished cells whose config hash is "
-        "unchanged, finishes interrupted ones from their checkpoint and retrains changed ones; the results "
-        "are the same whatever the nodes or the order. Without --address or RAY_ADDRESS it starts a local "
-        "Ray with this machine's cores and stops it at the end. On this development machine Ray must run in "
-        "a loopback-only network namespace: unshare -n sh -c 'ip link set lo up; aqrr sweep SPEC --out DIR' "
-        "(on a real cluster no namespace is needed). Exit code 0 when every cell finished, 1 when a cell "
-        "failed, 2 on bad input.",
+        description="Run every cell of SPEC (a YAML grid of trainings) as a Ray task: `aqrr train` plus "
+        "`aqrr evaluate` into DIR/<name>/. A rerun keeps finished cells, resumes interrupted ones and "
+        "retrains changed ones. Exit code 0: all finished, 1: a cell failed, 2: bad input. "
+        "See docs/sweep.md.",
     )
     p.add_argument("spec", type=Path, help="the sweep's YAML file")
     p.add_argument("--out", required=True, type=Path, help="sweep directory, one subdirectory per cell")
@@ -219,21 +205,10 @@ def _add_bench(sub) -> None:
     p = sub.add_parser(
         "bench",
         help="throughput benchmark (agent-updates/s, FLOP utilisation, env steps/s)",
-        description="Measures agent-updates/s (one env step + one gradient step on a batch) "
-        "for ddqn and aqrr at E = 1, 10, 100 seeds, a batched-matmul reference for FLOP "
-        "utilisation, the env's steps/s, and SB3 DQN when installed. E > 1 is measured with one "
-        "process and again with --workers processes (the matmul reference then uses as many threads). "
-        "At E = 100 it also times the gradient step alone, without env, acting or replay sampling: "
-        "what the loop would reach if those cost nothing. FLOPs are those actually done: with the target "
-        "cache, the rows it evaluated, as the learner counted them. The rows at E = 1 and E = 100, which "
-        "the targets compare, and SB3 are each the median of three timings, taken in three interleaved "
-        "rounds (one with --quick); each round's own ratios are given too, and their median. It warns on "
-        "stderr when the reference with more threads scales so poorly that the cores look shared (a check "
-        "that needs fewer threads per process than workers use together, as with `aqrr --threads 1 bench`), "
-        "and when the reference changed during the run. With E = 100 measured, it ends with issue 3's "
-        "targets for aqrr at E = 100 with the most workers (>= 15x its own E = 1 loop, >= 15x SB3, >= 40% "
-        "FLOP utilisation), met or missed, by the medians and by the rounds' median; a --quick run or one "
-        "that warned is marked not to be counted.",
+        description="Agent-updates/s (an env step and a gradient step on a batch) of ddqn and aqrr at "
+        "E = 1, 10, 100 seeds, in one process and with --workers; FLOP utilisation against a matmul "
+        "reference; the vector env's and SB3 DQN's steps/s; with E = 100, the targets met or missed. "
+        "What each figure means, the checks, the targets and the current figures: docs/speed.md.",
     )
     p.add_argument("--quick", action="store_true", help="fewer steps, one timing each: about a minute")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -277,12 +252,12 @@ def _add_cartpole(sub) -> None:
 
 
 def _train(args) -> None:
-    from aqrr.learning.loop import train
+    from aqrr.learning.training import train
 
-    cfg = preset(args.variant)
+    cfg, given = preset(args.variant), {}
     if args.episodes is not None:
-        cfg = cfg.replace(episodes=args.episodes)
-    cfg = _parse_overrides(cfg, args.overrides)
+        cfg, given = cfg.replace(episodes=args.episodes), {"episodes": f"--episodes {args.episodes}"}
+    cfg = _parse_overrides(cfg, args.overrides, given)
     seeds = list(range(args.seed_offset, args.seed_offset + args.seeds))
     n = cfg.episodes
     trace_episodes = (
@@ -299,6 +274,7 @@ def _train(args) -> None:
         trace_seeds=args.trace_seeds,
         trace_episodes=trace_episodes,
         workers=args.workers,
+        keep_checkpoint=args.keep_checkpoint,
     )
     print(json.dumps(result.metrics, indent=2))
 
@@ -306,17 +282,12 @@ def _train(args) -> None:
 def _evaluate(args) -> None:
     import pandas as pd
 
+    from aqrr.evaluation.greedy import EVAL_MAPS, evaluate, run_scenario
     from aqrr.learning.loop import check_out
-    from aqrr.study.evaluate import evaluate
     from aqrr.world.scenarios import scenario as get_scenario
 
-    run_config = args.run / "config.json"
-    if not run_config.exists():
-        raise ConfigError(f"{args.run} is not a run directory (no config.json)")
-    try:
-        scenario = args.scenario or json.loads(run_config.read_text())["scenario"]
-    except (ValueError, KeyError, TypeError):
-        raise ConfigError(f"{run_config} is not a run record of aqrr train (no scenario in it)") from None
+    trained_on = run_scenario(args.run)  # also checks that RUN is a run directory
+    scenario = args.scenario or trained_on
     if args.out is not None:
         if args.out.suffix not in (".csv", ".parquet"):
             raise ConfigError(f"--out must end in .csv or .parquet, got {args.out.name}")
@@ -326,7 +297,7 @@ def _evaluate(args) -> None:
     sc = get_scenario(scenario)
     if not sc.draws_map_seeds and args.maps is not None:
         raise ConfigError(f"--maps is for scenarios that draw maps; {scenario!r} has one map")
-    maps = sc.eval_map_seeds(100 if args.maps is None else args.maps)
+    maps = sc.eval_map_seeds(EVAL_MAPS if args.maps is None else args.maps)
     result = evaluate(args.run, scenario, maps, device=args.device)
     t = result.table
     if args.out is not None:
@@ -344,7 +315,7 @@ def _evaluate(args) -> None:
 
 
 def _sweep(args) -> int:
-    from aqrr.commands.sweep import sweep_command
+    from aqrr.sweep.executor import sweep_command
 
     if args.retries < 0:
         raise ConfigError(f"--retries must be >= 0, got {args.retries}")
@@ -352,7 +323,7 @@ def _sweep(args) -> int:
 
 
 def _bench(args) -> None:
-    from aqrr.commands.bench import run_bench
+    from aqrr.bench.run import run_bench
 
     run_bench(
         quick=args.quick,

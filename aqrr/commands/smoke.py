@@ -89,7 +89,7 @@ def expected_stages(sensitivity: bool = True) -> int:
     """A train stage per study scenario and variant, and the report; a sweep stage per sensitivity sweep
     and its report."""
     from aqrr.learning.variants import study_variants
-    from aqrr.study.questions import sweeps
+    from aqrr.study.sensitivity.questions import sweeps
     from aqrr.world.scenarios import study_scenarios
 
     study = len(study_scenarios()) * len(study_variants()) + 1

@@ -15,7 +15,7 @@ import numpy as np
 
 from aqrr.errors import ConfigError
 
-__all__ = ["Config", "ConfigError", "check_device"]
+__all__ = ["Config", "check_device"]
 
 REDISTRIBUTION_MODES = ("off", "paper", "consistent", "mixed")
 PRIO_KEYS = ("stored", "reward")
@@ -204,6 +204,37 @@ class Config:
             raise ConfigError(f"unknown config field(s): {', '.join(sorted(unknown))}")
         return dataclasses.replace(self, **overrides)
 
+    def with_values(self, values: dict) -> Config:
+        """This config with `values` (field -> text or YAML value) read by `parse_value`."""
+        return self.replace(**{name: self.parse_value(name, v) for name, v in values.items()})
+
+    @classmethod
+    def parse_value(cls, name: str, value):
+        """The value of field `name` from text (`aqrr train --set`) or a YAML value (a SPEC, params.yaml).
+
+        One rule for both: a field typed `X | None` takes null (text null or none); a bool takes true,
+        false, 1 or 0; a float takes any number (an int stays an int, as the dataclass's own defaults do)
+        and text such as 1e-3, which PyYAML leaves a string; a tuple takes a list or comma-separated text.
+        """
+        types = _field_types()
+        if name not in types:
+            raise ConfigError(f"unknown config field {name!r}; fields: {', '.join(types)}")
+        kind, optional = types[name]
+        if value is None or (optional and isinstance(value, str) and value.lower() in ("null", "none")):
+            if optional:
+                return None
+            raise ConfigError(f"{name}: cannot read null as {_ALLOWED[kind]}")
+        try:
+            if kind == "tuple":
+                items = value.split(",") if isinstance(value, str) else value
+                if not isinstance(items, (list, tuple)) or not items:
+                    raise ValueError
+                return tuple(_read("int", v) for v in items)
+            return _read(kind, value)
+        except ValueError:
+            allowed = _ALLOWED[kind] + (" or none (null)" if optional else "")
+            raise ConfigError(f"{name}: cannot read {value!r} as {allowed}") from None
+
     def epsilon(self, episode) -> np.ndarray:
         """ε for a (numpy array of) episode index(es): per-episode exponential decay to the floor."""
         episode = np.asarray(episode, dtype=np.float64)
@@ -217,6 +248,14 @@ class Config:
         d["hidden"] = list(self.hidden)
         return d
 
+    def canonical_dict(self) -> dict:
+        """`to_dict` with every float field a float: 90 and 90.0 are the same config (a sweep cell's hash)."""
+        d = self.to_dict()
+        for name, (kind, _) in _field_types().items():
+            if kind == "float" and d[name] is not None:
+                d[name] = float(d[name])
+        return d
+
     @classmethod
     def from_dict(cls, d: dict) -> Config:
         known = {f.name for f in fields(cls)}
@@ -224,6 +263,54 @@ class Config:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+_ALLOWED = {
+    "bool": "true or false (or 1, 0)",
+    "int": "an int",
+    "float": "a number (such as 0.5 or 1e-3)",
+    "str": "text",
+    "tuple": "comma-separated ints (a list of ints in YAML)",
+}
+
+
+def _field_types() -> dict[str, tuple[str, bool]]:
+    """Each field's kind (a key of _ALLOWED) and whether it takes None, from its declared type."""
+    out = {}
+    for f in fields(Config):
+        parts = [p.strip() for p in str(f.type).split("|")]
+        optional = "None" in parts
+        (base,) = [p for p in parts if p != "None"]
+        out[f.name] = ("tuple" if base.startswith("tuple") else base, optional)
+    return out
+
+
+def _read(kind: str, value):
+    """`value` (text or a YAML scalar) as a `kind`; ValueError when it is not one."""
+    is_int = isinstance(value, int) and not isinstance(value, bool)
+    if kind == "bool":
+        if isinstance(value, bool):
+            return value
+        if is_int and value in (0, 1):
+            return bool(value)
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0"):
+            return value.lower() in ("true", "1")
+    elif kind == "int":
+        if is_int:
+            return value
+        if isinstance(value, str):
+            return int(value)
+    elif kind == "float":
+        if is_int or isinstance(value, float):
+            return value
+        if isinstance(value, str):
+            try:
+                return int(value)
+            except ValueError:
+                return float(value)
+    elif kind == "str" and isinstance(value, str):
+        return value
+    raise ValueError(value)
 
 
 def check_device(device: str) -> None:

@@ -1,9 +1,11 @@
-"""The training loop: every seed of a run trained at once, in lockstep, on one vectorised env.
+"""The training loop: every seed of a `Training` trained at once, in lockstep, on one vectorised env, in
+this process.
 
-`train` reads top to bottom: set up (or resume), then per lockstep step act, step the env, stage and store
-transitions, learn, book finished episodes and checkpoint; at the end write the run directory
+`train_batch` reads top to bottom: set up (or resume), then per lockstep step act, step the env, stage and
+store transitions, learn, book finished episodes and checkpoint; at the end write the run directory
 (aqrr.learning.rundir). The bookkeeping lives in `EpisodeBook` (aqrr.learning.episodes), the checkpoint in
-`save_checkpoint` and `resume_checkpoint`, and several worker processes in aqrr.learning.workers.
+`save_checkpoint` and `resume_checkpoint`. The entry point that checks a training's inputs and may split it
+over worker processes is aqrr.learning.training; this module imports neither it nor aqrr.learning.workers.
 """
 
 from __future__ import annotations
@@ -18,11 +20,12 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from aqrr.learning.config import Config, ConfigError, check_device
+from aqrr.errors import ConfigError
+from aqrr.learning.config import Config
 from aqrr.learning.episodes import EpisodeBook
 from aqrr.learning.learner import Learner
 from aqrr.learning.replay import extra_fields
-from aqrr.learning.rundir import RunDir
+from aqrr.learning.rundir import CHECKPOINT, RunDir
 from aqrr.learning.staging import EpisodeStager
 from aqrr.world import ENV_ID
 
@@ -35,6 +38,38 @@ class StoppedEarly(RuntimeError):
     """Raised by train(stop_after_checkpoints=n): the run stopped as if killed right after a checkpoint."""
 
 
+@dataclass(frozen=True)
+class Training:
+    """One training's inputs, as aqrr.learning.training.train checked them: every seed of `seeds` trained for
+    cfg.episodes episodes of `scenario`, its files written into `out` when given. `stop_after_checkpoints`
+    and `max_steps` cut it short (tests, benchmarks); `keep_checkpoint` keeps the checkpoint of a finished
+    run, which is otherwise removed."""
+
+    cfg: Config
+    seeds: list[int]
+    scenario: str = "fixed"
+    out: Path | None = None
+    device: str = "cpu"
+    resume: bool = False
+    trace_seeds: tuple = ()
+    trace_episodes: tuple = ()
+    env_id: str = ENV_ID
+    stop_after_checkpoints: int | None = None
+    max_steps: int | None = None
+    keep_checkpoint: bool = False
+
+    @property
+    def rundir(self) -> RunDir | None:
+        return None if self.out is None else RunDir(self.out)
+
+    def run_record(self) -> dict:
+        return run_record(self.cfg, self.seeds, self.scenario, self.env_id, self.device)
+
+    @property
+    def label(self) -> str:
+        return progress_label(self.scenario, self.env_id)
+
+
 @dataclass
 class TrainResult:
     run_dir: Path | None
@@ -45,17 +80,6 @@ class TrainResult:
 
 
 # --- checks and setup ------------------------------------------------------------------------------------
-
-
-def check_seeds(seeds) -> list[int]:
-    seeds = [int(s) for s in seeds]
-    if not seeds:
-        raise ConfigError("seeds must be a non-empty list of integers")
-    if len(set(seeds)) != len(seeds):
-        raise ConfigError("seeds must be distinct")
-    if min(seeds) < 0 or max(seeds) >= 2**32:
-        raise ConfigError("seeds must be in [0, 2**32)")
-    return seeds
 
 
 def check_out(out: Path | None, what: str = "--out", file: bool = False) -> None:
@@ -111,19 +135,6 @@ def refuse_other_run(saved: dict, run: dict, out: Path) -> None:
         raise ConfigError(f"--resume: {out} holds a run with a different setup ({', '.join(diff)})")
 
 
-def check_resume_layout(rundir: RunDir, workers: int) -> None:
-    """--resume must use the worker count the checkpoints were written with: each worker's checkpoint holds
-    only its own group of seeds."""
-    if not rundir.path.exists():
-        return
-    shards = rundir.checkpointed_shards()
-    found = len(shards) if shards else (1 if rundir.has_checkpoint() else None)
-    if found is not None and found != workers:
-        raise ConfigError(
-            f"--resume: {rundir.path} was checkpointed by {found} worker(s); resume it with --workers {found}"
-        )
-
-
 def progress_label(scenario: str, env_id: str) -> str:
     """What a progress bar names: the scenario on the path-planning env, else the env (a scenario means
     nothing to CartPole)."""
@@ -172,7 +183,7 @@ def save_checkpoint(rundir: RunDir, run: dict, learner: Learner, stager, book: E
 
 def resume_checkpoint(rundir: RunDir, run: dict, device, learner: Learner, stager, book: EpisodeBook, env):
     """Load the checkpoint in `rundir` into the given objects; returns the observations to continue from."""
-    path = rundir / "checkpoint.pt"
+    path = rundir / CHECKPOINT
     ckpt = rundir.read_checkpoint(device)
     if not isinstance(ckpt, dict) or ckpt.get("format", 1) != CHECKPOINT_FORMAT:
         found = ckpt.get("format", 1) if isinstance(ckpt, dict) else "unknown"
@@ -204,32 +215,33 @@ class _Parts:
         save_checkpoint(self.rundir, self.run, self.learner, self.stager, self.book, self.env, obs)
 
 
-def _start(cfg, seeds, scenario, rundir, device, resume, trace_seeds, trace_episodes, env_id, _on_episodes):
-    """The env, learner, stager and book of a fresh run, or of the checkpointed one in `rundir` on resume;
-    returns them and the observations to start from. Writes config.json."""
+def _start(job: Training, on_episodes):
+    """The env, learner, stager and book of a fresh run, or of the checkpointed one in the run directory on
+    resume; returns them and the observations to start from. Writes config.json."""
     keep_freed_memory()
-    env = make_env(env_id, len(seeds), scenario, cfg)
-    obs_dim, _ = env_dims(env)
+    cfg, seeds, rundir = job.cfg, job.seeds, job.rundir
+    env = make_env(job.env_id, len(seeds), job.scenario, cfg)
+    obs_dim, n_actions = env_dims(env)
     E = len(seeds)
-    run = run_record(cfg, seeds, scenario, env_id, device)
-    learner = Learner(cfg, seeds, obs_dim, env_dims(env)[1], device)
+    run = job.run_record()
+    learner = Learner(cfg, seeds, obs_dim, n_actions, job.device)
     stager = EpisodeStager(
         E, cfg.max_episode_steps, obs_dim, cfg.n_step, cfg.gamma, cfg.redistribution, **stager_options(cfg)
     )
-    traced = [seeds.index(s) for s in trace_seeds if s in seeds]
-    book = EpisodeBook(E, traced, (int(e) for e in trace_episodes))
+    traced = [seeds.index(s) for s in job.trace_seeds if s in seeds]
+    book = EpisodeBook(E, traced, (int(e) for e in job.trace_episodes))
     parts = _Parts(env, learner, stager, book, run, rundir, rundir is not None and hasattr(env, "state_dict"))
 
-    if resume and rundir is not None and rundir.has_checkpoint():
+    if job.resume and rundir is not None and rundir.has_checkpoint():
         if not parts.can_checkpoint:
-            raise ConfigError(f"--resume: {env_id} writes no checkpoints")
-        obs = resume_checkpoint(rundir, run, device, learner, stager, book, env)
-        if _on_episodes is not None:  # a worker tells its parent's progress bar what is done already
-            _on_episodes(int(book.episode.sum()))
+            raise ConfigError(f"--resume: {job.env_id} writes no checkpoints")
+        obs = resume_checkpoint(rundir, run, job.device, learner, stager, book, env)
+        if on_episodes is not None:  # a worker tells its parent's progress bar what is done already
+            on_episodes(int(book.episode.sum()))
     else:
         obs, _ = env.reset(seed=seeds)
     if rundir is not None:
-        if not resume:
+        if not job.resume:
             rundir.clear_checkpoints()  # a later --resume can only continue this run
         rundir.write_config(run)
     return parts, obs
@@ -238,79 +250,21 @@ def _start(cfg, seeds, scenario, rundir, device, resume, trace_seeds, trace_epis
 # --- the loop --------------------------------------------------------------------------------------------
 
 
-def train(
-    cfg: Config,
-    seeds,
-    scenario: str = "fixed",
-    out: str | Path | None = None,
-    device: str = "cpu",
-    resume: bool = False,
-    progress: bool = True,
-    trace_seeds=(),
-    trace_episodes=(),
-    env_id: str = ENV_ID,
-    stop_after_checkpoints: int | None = None,
-    max_steps: int | None = None,
-    workers: int = 1,
-    _on_episodes=None,
-) -> TrainResult:
-    """Train every seed in `seeds` for cfg.episodes episodes of `scenario`, all at once.
+def train_batch(job: Training, progress: bool = True, on_episodes=None) -> TrainResult:
+    """Train every seed of `job` as one batch in this process; `on_episodes(n)` is told of every n episodes
+    finished (a worker's progress, for its parent's bar).
 
-    Writes, when `out` is given, the run directory's training files (aqrr.learning.rundir) and a checkpoint
-    every `cfg.checkpoint_every` episodes. With resume=True a checkpoint in `out` is continued, and the
-    result is identical to an uninterrupted run. `stop_after_checkpoints` stops early after that many
-    checkpoints (to test resuming); `max_steps` stops after that many lockstep steps (benchmarks; the result
-    then covers only the finished episodes). Only the path-planning env checkpoints: others write no
-    checkpoint and cannot resume.
-
-    `workers` > 1 splits the seeds into that many contiguous groups, each trained as its own batch in its
-    own process (aqrr.learning.workers); since every seed's training is independent of its batch-mates, the
-    result is the same as with one worker, only the wall-clock fields differ.
-    """
-    seeds = check_seeds(seeds)
-    check_device(device)
-    if not isinstance(workers, int) or workers < 1:
-        raise ConfigError(f"workers must be an integer >= 1, got {workers!r}")
-    workers = min(workers, len(seeds))
-    rundir = RunDir(out) if out is not None else None
-    check_out(None if rundir is None else rundir.path)
-    if resume and rundir is not None:
-        check_resume_layout(rundir, workers)
-    if workers > 1:
-        from aqrr.learning.workers import train_sharded
-
-        args = dict(
-            cfg=cfg,
-            scenario=scenario,
-            device=device,
-            resume=resume,
-            trace_seeds=trace_seeds,
-            trace_episodes=trace_episodes,
-            env_id=env_id,
-            stop_after_checkpoints=stop_after_checkpoints,
-            max_steps=max_steps,
-        )
-        return train_sharded(seeds, rundir, workers, progress, args)
-    p, obs = _start(
-        cfg, seeds, scenario, rundir, device, resume, trace_seeds, trace_episodes, env_id, _on_episodes
-    )
-    return _run_loop(
-        p,
-        obs,
-        cfg,
-        seeds,
-        progress,
-        progress_label(scenario, env_id),
-        stop_after_checkpoints,
-        max_steps,
-        _on_episodes,
-    )
+    Writes, when job.out is given, the run directory's training files (aqrr.learning.rundir) and a
+    checkpoint every `cfg.checkpoint_every` episodes. With job.resume a checkpoint in it is continued, and
+    the result is identical to an uninterrupted run. Only the path-planning env checkpoints: others write
+    no checkpoint and cannot resume."""
+    p, obs = _start(job, on_episodes)
+    return _run_loop(p, obs, job, progress, on_episodes)
 
 
-def _run_loop(
-    p: _Parts, obs, cfg: Config, seeds, progress, label, stop_after_checkpoints, max_steps, _on_episodes
-):
+def _run_loop(p: _Parts, obs, job: Training, progress: bool, on_episodes) -> TrainResult:
     """The lockstep loop over every seed of the batch until each has run cfg.episodes episodes."""
+    cfg, seeds, max_steps, stop_after = job.cfg, job.seeds, job.max_steps, job.stop_after_checkpoints
     env, learner, stager, book, E = p.env, p.learner, p.stager, p.book, len(seeds)
     positions = getattr(env, "positions", None)
     prev_pos = None if positions is None else positions.copy()
@@ -319,7 +273,7 @@ def _run_loop(
         total=E * cfg.episodes,
         initial=int(book.episode.sum()),
         disable=not progress,
-        desc=f"train {label}",
+        desc=f"train {job.label}",
         unit="ep",
         smoothing=0.05,
     )
@@ -359,8 +313,8 @@ def _run_loop(
         wall = time.perf_counter() - t0
         book.end_episodes(ended, seeds, info, terminated, truncated, epsilon, wall, has_positions)
         bar.update(int(ended.sum()))
-        if _on_episodes is not None and ended.any():
-            _on_episodes(int(ended.sum()))
+        if on_episodes is not None and ended.any():
+            on_episodes(int(ended.sum()))
         book.was_done = done & live
         book.global_step += 1
         obs = next_obs
@@ -371,16 +325,18 @@ def _run_loop(
             book.elapsed = time.perf_counter() - t0
             p.checkpoint(obs)
             checkpoints_written += 1
-            if stop_after_checkpoints is not None and checkpoints_written >= stop_after_checkpoints:
+            if stop_after is not None and checkpoints_written >= stop_after:
                 bar.close()
                 raise StoppedEarly(f"stopped after {checkpoints_written} checkpoint(s), as asked")
     bar.close()
     book.elapsed = time.perf_counter() - t0
-    return _finish(p, obs, cfg, seeds)
+    return _finish(p, obs, job)
 
 
-def _finish(p: _Parts, obs, cfg: Config, seeds) -> TrainResult:
-    """The run's result; with a run directory, the last checkpoint and the training files."""
+def _finish(p: _Parts, obs, job: Training) -> TrainResult:
+    """The run's result; with a run directory, the training files, and the last checkpoint unless the run
+    finished and job.keep_checkpoint is off (a finished run has nothing to resume)."""
+    cfg, seeds = job.cfg, job.seeds
     learner, book, rundir, E = p.learner, p.book, p.rundir, len(seeds)
     episodes = book.episodes()
     grad_steps = int(learner.grad_steps.sum())
@@ -388,9 +344,12 @@ def _finish(p: _Parts, obs, cfg: Config, seeds) -> TrainResult:
     weights = learner.weights()
     traces = book.sorted_traces(seeds)
     if rundir is not None:
-        if p.can_checkpoint:
+        keep = job.keep_checkpoint or (book.episode < cfg.episodes).any()  # max_steps stopped it early
+        if p.can_checkpoint and keep:
             p.checkpoint(obs)
         write_outputs(rundir, episodes, weights, traces, metrics, seeds, cfg, *env_dims(p.env))
+        if not keep:
+            rundir.clear_checkpoints()
     return TrainResult(None if rundir is None else rundir.path, episodes, metrics, weights, traces)
 
 

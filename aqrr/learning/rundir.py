@@ -10,6 +10,11 @@
     eval.parquet       greedy evaluation, one row per (seed, map)
     eval_paths.npz     the evaluation's paths, rows aligned with eval.parquet
     stage.json         a pipeline stage's wall times (train, eval, recording)
+    sweep.json         `aqrr sweep`'s marker of a finished cell, written last (aqrr.sweep.cell)
+    sweep-error.txt    the traceback of a sweep cell that failed
+
+and in a sweep's directory, beside its cells: .sweep-token (the running sweep's name, which a cell checks)
+and .sweep-starts/ (an empty file per start of a cell's task, for the progress bar).
 
 Every write is atomic (a temporary file, then a rename), so a killed process leaves the previous version or
 none, never half a file. Everything loads as data: torch files with ``weights_only=True``, so a run
@@ -40,6 +45,10 @@ SHARDS = "shards"
 EVAL = "eval.parquet"
 EVAL_PATHS = "eval_paths.npz"
 STAGE = "stage.json"
+SWEEP_MARKER = "sweep.json"
+SWEEP_ERROR = "sweep-error.txt"
+SWEEP_TOKEN = ".sweep-token"
+SWEEP_STARTS = ".sweep-starts"
 
 TRAINING_FILES = (CONFIG, EPISODES, WEIGHTS, TRACES, METRICS)
 """What a finished training leaves (the checkpoint aside)."""

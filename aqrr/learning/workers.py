@@ -5,11 +5,16 @@ the GIL, so threads cannot use the second core; processes can. Each worker train
 writes a run directory of its own under out/shards/<k>/ (its checkpoint included), and sends its result
 back; the parent merges them in seed order. Every seed's training is independent of its batch-mates, so
 the merged result equals one process's, bit for bit.
+
+A worker ends when its parent does, however the parent ends (killed, too): `_exit_with_parent`.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import pickle
+import shutil
 import threading
 import time
 import traceback
@@ -19,30 +24,71 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from aqrr.learning.config import ConfigError
+from aqrr.errors import ConfigError
 from aqrr.learning.learner import TrainingDiverged
 from aqrr.learning.loop import (
     StoppedEarly,
+    Training,
     TrainResult,
     env_dims,
     make_env,
-    progress_label,
     refuse_other_run,
-    run_record,
     summarise,
-    train,
+    train_batch,
     write_outputs,
 )
-from aqrr.learning.rundir import RunDir
+from aqrr.learning.rundir import CONFIG, RunDir
+
+# A worker's exit code when it found itself importing a script that calls train() at its top level.
+UNGUARDED_MAIN_EXIT = 86
+
+UNGUARDED_MAIN = (
+    "train(..., workers > 1) was called at the top level of a script: each worker process imports the "
+    'script again; put the call under `if __name__ == "__main__":`'
+)
 
 
-def _shard_main(k: int, queue, threads: int, args: dict) -> None:
+def exit_if_importing_main() -> None:
+    """End this process quietly if it is a worker importing the script that started it, and that script
+    called train() at its top level: the worker would train too, then fail to start workers of its own.
+    The parent then fails with UNGUARDED_MAIN. `_inheriting` is the flag multiprocessing itself checks to
+    refuse starting a process at that point (CPython since 3.4)."""
+    import multiprocessing as mp
+
+    if getattr(mp.current_process(), "_inheriting", False):
+        os._exit(UNGUARDED_MAIN_EXIT)
+
+
+def _exit_with_parent(parent_tmp: str) -> None:
+    """End this worker as soon as its parent is gone.
+
+    Otherwise a killed parent left its workers training, then blocked for good on the full queue no one
+    reads, and with them the forkserver and the resource tracker (each ends once every process holding its
+    pipe has). The parent's sentinel, a pipe whose other end only the parent holds, becomes readable when the
+    parent ends, however it ends. The parent's multiprocessing temp dir (its forkserver's socket) is removed
+    here too: a killed parent never runs the finalizer that would have."""
+    from multiprocessing import connection, parent_process
+
+    parent = parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        connection.wait([parent.sentinel])
+        shutil.rmtree(parent_tmp, ignore_errors=True)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _shard_main(k: int, queue, threads: int, job: Training, parent_tmp: str) -> None:
+    _exit_with_parent(parent_tmp)
     torch.set_num_threads(threads)
     # tqdm otherwise makes a multiprocessing lock (a named semaphore) even for a disabled bar; a worker that
     # is terminated, when another one fails, would leave it behind, and Python warns of it at exit.
     tqdm.set_lock(threading.RLock())
     try:
-        result = train(**args, progress=False, _on_episodes=lambda n: queue.put(("episodes", k, n)))
+        result = train_batch(job, progress=False, on_episodes=lambda n: queue.put(("episodes", k, n)))
         # As bytes: a queue would pass tensors as shared-memory handles, which die with this process. The
         # bytes come from this process's own training, never from a file.
         queue.put(("done", k, pickle.dumps(result)))
@@ -73,14 +119,14 @@ def _context():
     # OpenMP pool, which a plain fork of a busy parent is not).
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["aqrr.learning.loop"])
+        ctx.set_forkserver_preload(["aqrr.learning.workers"])
         return ctx
     return mp.get_context("spawn")
 
 
 def _start_run_record(rundir: RunDir, run: dict, resume: bool) -> None:
     """config.json of the merged run, checked against the saved one on --resume before it is rewritten."""
-    if resume and rundir.exists("config.json"):
+    if resume and rundir.exists(CONFIG):
         refuse_other_run(rundir.read_config(), run, rundir.path)
     elif not resume:
         rundir.clear_checkpoints()
@@ -110,6 +156,8 @@ def _collect(queue, procs, workers: int, bar) -> tuple[dict, list]:
             # messages would otherwise keep a dead worker from ever being noticed.
             dead = [k for k, p in enumerate(procs) if p.exitcode not in (None, 0) and k not in results]
             if dead and queue.empty():
+                if any(procs[k].exitcode == UNGUARDED_MAIN_EXIT for k in dead):
+                    raise ConfigError(UNGUARDED_MAIN)
                 raise RuntimeError(f"training worker(s) {dead} died (exit code {procs[dead[0]].exitcode})")
     finally:
         bar.close()
@@ -123,29 +171,35 @@ def _collect(queue, procs, workers: int, bar) -> tuple[dict, list]:
     return results, errors
 
 
-def train_sharded(seeds, rundir: RunDir | None, workers: int, progress: bool, args: dict) -> TrainResult:
-    """train() with the seeds split over `workers` processes; `args` are train's other arguments."""
-    cfg, resume = args["cfg"], args["resume"]
-    probe = make_env(args["env_id"], 1, args["scenario"], cfg)  # bad input fails here, before any worker
+def train_sharded(job: Training, workers: int, progress: bool) -> TrainResult:
+    """`job` trained with its seeds split over `workers` processes."""
+    import multiprocessing.util
+
+    cfg, seeds, rundir = job.cfg, job.seeds, job.rundir
+    probe = make_env(job.env_id, 1, job.scenario, cfg)  # bad input fails here, before any worker
     obs_dim, n_actions = env_dims(probe)
     groups = [g.tolist() for g in np.array_split(np.array(seeds), workers)]
     threads = max(1, torch.get_num_threads() // workers)
     t0 = time.perf_counter()
     if rundir is not None:
-        _start_run_record(
-            rundir, run_record(cfg, seeds, args["scenario"], args["env_id"], args["device"]), resume
-        )
+        _start_run_record(rundir, job.run_record(), job.resume)
     ctx = _context()
     queue = ctx.Queue()
+    parent_tmp = multiprocessing.util.get_temp_dir()
     procs = []
     for k, group in enumerate(groups):
-        shard = {**args, "seeds": group, "out": None if rundir is None else rundir.shard(k).path}
-        procs.append(ctx.Process(target=_shard_main, args=(k, queue, threads, shard), daemon=True))
+        # A worker keeps its checkpoint: until every worker has finished, a --resume needs all of them.
+        shard = dataclasses.replace(
+            job, seeds=group, out=None if rundir is None else rundir.shard(k).path, keep_checkpoint=True
+        )
+        procs.append(
+            ctx.Process(target=_shard_main, args=(k, queue, threads, shard, parent_tmp), daemon=True)
+        )
         procs[-1].start()
     bar = tqdm(
         total=len(seeds) * cfg.episodes,
         disable=not progress,
-        desc=f"train {progress_label(args['scenario'], args['env_id'])} ({workers} workers)",
+        desc=f"train {job.label} ({workers} workers)",
         unit="ep",
         smoothing=0.05,
     )
@@ -160,7 +214,7 @@ def train_sharded(seeds, rundir: RunDir | None, workers: int, progress: bool, ar
     weights = [torch.cat(ws) for ws in zip(*(r.weights for r in parts), strict=True)]
     traces = [t for r in parts for t in r.traces]
     elapsed = time.perf_counter() - t0
-    if resume:  # as with one worker, the wall time includes the interrupted part
+    if job.resume:  # as with one worker, the wall time includes the interrupted part
         elapsed = max(elapsed, max(r.metrics["wall_time_s"] for r in parts))
     metrics = summarise(
         episodes,
@@ -172,4 +226,7 @@ def train_sharded(seeds, rundir: RunDir | None, workers: int, progress: bool, ar
     )
     if rundir is not None:
         write_outputs(rundir, episodes, weights, traces, metrics, seeds, cfg, obs_dim, n_actions)
+        finished = len(episodes) == len(seeds) * cfg.episodes  # not cut short by max_steps
+        if finished and not job.keep_checkpoint:
+            rundir.clear_checkpoints()
     return TrainResult(None if rundir is None else rundir.path, episodes, metrics, weights, traces)

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
+import scipy.stats
 
 from aqrr.study import stats
 
@@ -93,7 +94,7 @@ def _bootstrap(
     n = samples[0].size
     if n < 2:
         return Paired(stats.Estimate(float("nan"), float("nan"), float("nan"), n))
-    res = stats._scipy_stats().bootstrap(
+    res = scipy.stats.bootstrap(
         samples,
         statistic,
         n_resamples=n_resamples,

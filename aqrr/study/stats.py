@@ -18,9 +18,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import pandas as pd
+import scipy.stats
 
-CONFIDENCE = 0.95
+from aqrr.evaluation.summary import CONFIDENCE
+
 N_RESAMPLES = 5000
 
 
@@ -47,14 +48,6 @@ class Estimate:
 
 
 NAN = Estimate(float("nan"), float("nan"), float("nan"), 0)
-
-
-def _scipy_stats():
-    """scipy.stats, imported on first use: a train stage needs only `per_training`, and the import took
-    about 1.7 s of every train stage's start on the AMD machine."""
-    import scipy.stats
-
-    return scipy.stats
 
 
 def _clean(x) -> np.ndarray:
@@ -86,7 +79,7 @@ def bootstrap_ci(
     n = int(sum(s.size for s in clean))
     # Keep each vectorised call near 1e7 numbers so a 10,000-observation pool fits in memory.
     batch = max(1, min(n_resamples, 10_000_000 // n))
-    res = _scipy_stats().bootstrap(
+    res = scipy.stats.bootstrap(
         tuple(clean),
         statistic,
         n_resamples=n_resamples,
@@ -111,7 +104,7 @@ def _mean(*samples, axis=-1):
 
 
 def _iqm(*samples, axis=-1):
-    return _scipy_stats().trim_mean(_pooled(*samples), 0.25, axis=-1)
+    return scipy.stats.trim_mean(_pooled(*samples), 0.25, axis=-1)
 
 
 def mean_ci(x, **kw) -> Estimate:
@@ -122,7 +115,7 @@ def mean_ci(x, **kw) -> Estimate:
 def iqm(x) -> float:
     """Interquartile mean: the mean of the middle 50% (scipy's trim_mean with 25% cut from each end)."""
     a = _clean(x)
-    return float(_scipy_stats().trim_mean(a, 0.25)) if a.size else float("nan")
+    return float(scipy.stats.trim_mean(a, 0.25)) if a.size else float("nan")
 
 
 def iqm_ci(strata: Sequence, **kw) -> Estimate:
@@ -155,7 +148,7 @@ def cluster_ci(
     def stat(picked):  # one resample of group indices (scipy calls it once per resample)
         return statistic(np.concatenate([clean[int(k)] for k in picked]))
 
-    res = _scipy_stats().bootstrap(
+    res = scipy.stats.bootstrap(
         (np.arange(len(clean)),),
         stat,
         n_resamples=n_resamples,
@@ -180,7 +173,7 @@ def prob_improvement(x, y) -> float:
 def _poi(x, y, axis=-1):
     # Ranks of the pooled sample give U = (sum of x's midranks) - n(n+1)/2; midranks make a tie count 1/2.
     n, m = x.shape[-1], y.shape[-1]
-    ranks = _scipy_stats().rankdata(np.concatenate([x, y], axis=-1), axis=-1)
+    ranks = scipy.stats.rankdata(np.concatenate([x, y], axis=-1), axis=-1)
     u = ranks[..., :n].sum(axis=-1) - n * (n + 1) / 2
     return u / (n * m)
 
@@ -212,45 +205,3 @@ def ratio_ci(x, y, **kw) -> Estimate:
         return np.mean(a, axis=-1) / np.mean(b, axis=-1)
 
     return bootstrap_ci([x, y], stat, **kw)
-
-
-def mean_band(x: np.ndarray, *, confidence: float = CONFIDENCE, n_resamples: int = 2000, seed: int = 0):
-    """Per-column mean and percentile bootstrap band of a [seeds, T] array (learning-curve bands): every
-    column's seeds resampled by ``scipy.stats.bootstrap``, all columns in one vectorised call.
-
-    Returns (mean, low, high), each of shape [T]. With a single seed the band collapses onto the mean.
-    """
-    x = np.asarray(x, dtype=float)
-    mean = np.nanmean(x, axis=0)
-    if x.shape[0] < 2:
-        return mean, mean.copy(), mean.copy()
-    res = _scipy_stats().bootstrap(
-        (x,),
-        lambda a, axis: np.nanmean(a, axis=axis),
-        n_resamples=n_resamples,
-        batch=max(1, min(n_resamples, 10_000_000 // x.size)),
-        vectorized=True,
-        axis=0,
-        confidence_level=confidence,
-        method="percentile",
-        rng=np.random.default_rng(seed),
-    )
-    return mean, res.confidence_interval.low, res.confidence_interval.high
-
-
-def per_training(episodes: pd.DataFrame, last: int = 10) -> pd.DataFrame:
-    """One row per training (seed): means over its last ``last`` episodes of return, steps, reward per step,
-    and the standard deviation of its return there (the paper's "stability" in late training)."""
-    ep = episodes.sort_values(["seed", "episode"])
-    tail = ep.groupby("seed", group_keys=False).tail(last)
-    tail = tail.assign(reward_per_step=tail["return"] / tail["steps"].clip(lower=1))
-    g = tail.groupby("seed")
-    return pd.DataFrame(
-        {
-            "average_return": g["return"].mean(),
-            "average_steps": g["steps"].mean(),
-            "average_reward_per_step": g["reward_per_step"].mean(),
-            "return_std": g["return"].std(ddof=0),
-            "success": g["success"].mean(),
-        }
-    )

@@ -1,11 +1,11 @@
-"""Per-training measures beside `aqrr.study.stats.per_training`'s, for the report only.
+"""Per-training measures beside `aqrr.evaluation.summary.per_training`'s, for the reports only.
 
-`stats.per_training` (which the train stages use too) gives the paper's literal figures: means over all of
+`summary.per_training` (the train stage's summary) gives the paper's literal figures: means over all of
 a training's last episodes, whatever their outcome. A training that collides early has short episodes, so
 its literal average steps look efficient; the measures here separate outcome from efficiency:
 
 - ``success_steps``: mean steps of the last episodes that reached the goal (NaN where none did), and
-  ``successes``, how many did (``success`` in `stats.per_training` is their share);
+  ``successes``, how many did (``success`` in `summary.per_training` is their share);
 - ``episodes_to_streak``: the testable analogue of the paper's "average time" (Formula 12, the time until
   the agent reaches the target): the number of episodes a training takes until it has reached the goal in
   `STREAK` consecutive episodes, the episode that completes the run counted. A training that never does is
@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from aqrr.study import stats
+from aqrr.evaluation import summary
 
 STREAK = 5
 """Consecutive successful episodes the time analogue waits for."""
@@ -38,9 +38,9 @@ def episodes_to_streak(success, streak: int = STREAK) -> tuple[int, bool]:
 
 
 def per_training(episodes: pd.DataFrame, last: int = 10, streak: int = STREAK) -> pd.DataFrame:
-    """`stats.per_training`'s columns, unchanged, and after them ``success_steps``, ``successes``,
+    """`summary.per_training`'s columns, unchanged, and after them ``success_steps``, ``successes``,
     ``episodes_to_streak`` and ``streak_censored`` (see the module's docstring). One row per seed."""
-    base = stats.per_training(episodes, last)
+    base = summary.per_training(episodes, last)
     ep = episodes.sort_values(["seed", "episode"])
     tail = ep.groupby("seed", group_keys=False).tail(last)
     won = tail[tail["success"].astype(bool)]

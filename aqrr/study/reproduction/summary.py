@@ -9,8 +9,9 @@ import numpy as np
 import pandas as pd
 
 from aqrr.learning import variants
-from aqrr.study import claims, paired, stats
-from aqrr.study.tables import METRIC_LABELS, p_better_column, paired_column
+from aqrr.study import paired, stats
+from aqrr.study.reproduction import claims
+from aqrr.study.reproduction.tables import METRIC_LABELS, p_better_column, paired_column
 from aqrr.study.trainings import STREAK
 from aqrr.world.scenarios import study_scenarios
 

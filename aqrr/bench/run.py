@@ -6,8 +6,8 @@ env, replay, acting and the masked lockstep; the warm-up steps before `learning_
 only the steps after every seed has started learning.
 
 This module runs the measurements in their order and prints what they give; the timings themselves are in
-`bench_timers`, the FLOP count in `bench_flops`, the host checks and the targets in `bench_verdicts`. The
-steps call the timers by the names imported here, so a test that fakes a timer replaces it in this module.
+`timers`, the FLOP count in `flops`, the host checks and the verdicts in `verdicts`, the targets in `targets`.
+The steps call the timers by the names imported here, so a test that fakes a timer replaces it in this module.
 """
 
 from __future__ import annotations
@@ -19,15 +19,16 @@ from dataclasses import dataclass
 
 import torch
 
-from aqrr.commands.bench_flops import update_flops
-from aqrr.commands.bench_timers import (
+from aqrr.bench.flops import update_flops
+from aqrr.bench.targets import target
+from aqrr.bench.timers import (
     gradient_step_rate,
     learner_timer,
     matmul_profile,
     matmul_reference,
     sb3_timer,
 )
-from aqrr.commands.bench_verdicts import host_drift_warning, shared_cores_warning, target_verdicts
+from aqrr.bench.verdicts import host_drift_warning, shared_cores_warning, target_verdicts
 from aqrr.learning.variants import preset
 from aqrr.study.machine import machine_info
 
@@ -212,7 +213,7 @@ def _time_gradient_step_alone(plan: _Plan, bar) -> list[dict]:
 
 
 def _time_env(plan: _Plan, bar) -> dict:
-    from aqrr.commands.envbench import benchmark_env
+    from aqrr.bench.env import benchmark_env
 
     bar.set_postfix_str("vector env")
     env = benchmark_env(num_envs=100, scenario="random", steps=200 if plan.quick else 2000, repeats=5)
@@ -353,9 +354,11 @@ def _print_text(report: dict, plan: _Plan, m: _Measured) -> None:
     refs = ", ".join(
         f"{m.reference[w] / 1e9:.1f} GFLOP/s ({n} thread{'s' * (n > 1)})" for w, n in plan.threads.items()
     )
+    env, env_target = m.env["env_steps_per_s"], target("env_steps_per_s")
     print(
-        f"matmul reference: {refs}; vector env (N=100, random): "
-        f"{m.env['env_steps_per_s']:,.0f} env-steps/s; SB3 DQN: {sb3_text}"
+        f"matmul reference: {refs}; vector env (N=100, random): {env_target.show(env)} "
+        f"({env_target.name} {env_target.bound}: {'met' if env_target.met(env) else 'MISSED'}); "
+        f"SB3 DQN: {sb3_text}"
     )
     for c in m.step_only:
         print(
@@ -376,28 +379,24 @@ def _print_text(report: dict, plan: _Plan, m: _Measured) -> None:
     print(f"machine: {report['machine']}")
 
 
-def _print_targets(targets: list[dict], workers: int, quick: bool) -> None:
-    print(f"issue 3's targets, aqrr at E = 100 with {workers} worker{'s' * (workers > 1)}:")
-    for v in targets:
+def _print_targets(verdicts: list[dict], workers: int, quick: bool) -> None:
+    print(f"targets (docs/speed.md), aqrr at E = 100 with {workers} worker{'s' * (workers > 1)}:")
+    for v in verdicts:
         print(_verdict_line(v))
     if quick:
         print("  (not to be counted: --quick is a sanity check, not a measurement)")
-    elif not targets[0]["counted"]:
+    elif not verdicts[0]["counted"]:
         print("  (not to be counted: see the warning below)")
 
 
 def _verdict_line(v: dict) -> str:
-    if v["target"] == "flop_utilization":
-        what, fmt = f">= {v['at_least']:.0%} FLOP utilisation", "{:.1%}"
-    else:
-        other = "its own E = 1 loop" if v["target"] == "over_e1" else "SB3 DQN single-seed"
-        what, fmt = f">= {v['at_least']:g}x {other}", "{:.2f}x"
+    t = target(v["target"])
     if v["value"] is None:
-        return f"  {what}: not measured"
-    text = f"  {what}: {fmt.format(v['value'])} {'met' if v['met'] else 'MISSED'}"
+        return f"  {t.name} {t.bound}: not measured"
+    text = f"  {t.name} {t.bound}: {t.show(v['value'])} {'met' if v['met'] else 'MISSED'}"
     if v["median_of_rounds"] is not None:
         text += (
-            f"; by the rounds' median {fmt.format(v['median_of_rounds'])} "
+            f"; by the rounds' median {t.show(v['median_of_rounds'])} "
             f"{'met' if v['met_by_median_of_rounds'] else 'MISSED'}"
         )
     return text

@@ -1,7 +1,7 @@
 """The paper's claims, each checked against a study's numbers and given a verdict, with the p-value the
 verdict rests on and whether it survives a Holm correction over all claims. Computed from the per-training
-measures of `aqrr.study.trainings` and the tables of `aqrr.study.tables`, never typed. The report's opening
-summary of where ours and the paper's part is in `aqrr.study.summary`.
+measures of `aqrr.study.trainings` and the tables of `tables`, never typed. The report's opening
+summary of where ours and the paper's part is in `summary`.
 
 Every 'variant vs variant' verdict rests on paired comparisons over seeds (`aqrr.study.paired`); the
 unpaired P(better) is kept beside it as a second column.
@@ -14,7 +14,8 @@ import pandas as pd
 
 from aqrr.learning import variants
 from aqrr.study import paired, stats
-from aqrr.study.tables import Options, count_word, improvement, time_per_training, train_cache
+from aqrr.study.options import Options
+from aqrr.study.reproduction.tables import count_word, improvement, time_per_training, train_cache
 from aqrr.study.trainings import STREAK
 from aqrr.world.scenarios import SCENARIOS, study_scenarios
 

@@ -4,8 +4,8 @@ Each question tests one explanation of AQRR's gain by training *arms*: a variant
 preset, and a training budget. An arm of the fixed and random scenarios with nothing changed is a
 *reference* arm: the variant at the study's protocol, trained once in the `reference` sweep and shared by
 every question that shows it (`is_reference`). The pipeline
-writes each sweep's SPEC from here (``python -m aqrr.study.questions SWEEP``), `aqrr sweep` runs it,
-and `aqrr.study.sensitivity` reads the cells back through the same declarations, so a cell's name, its
+writes each sweep's SPEC from here (``python -m aqrr.study.sensitivity.questions SWEEP``), `aqrr sweep`
+runs it, and `cells` reads the cells back through the same declarations, so a cell's name, its
 directory and its place in a figure cannot disagree.
 
 Every arm of every scenario trains the same seeds 0..n-1, so two arms of a scenario pair by seed.
@@ -20,6 +20,7 @@ from pathlib import Path
 
 from aqrr.errors import ConfigError
 from aqrr.learning import variants
+from aqrr.learning.config import Config
 from aqrr.world import scenarios as world
 
 REFERENCE = "reference"
@@ -220,6 +221,10 @@ def spec(sweep: str, params: dict) -> dict:
         raise ConfigError(
             f"params: sensitivity.seeds, .blocked_seeds, .episodes, config, eval.maps: {err}"
         ) from None
+    try:  # read as the sweep will read the SPEC's `set:`, so a bad value is refused here already
+        parsed = {k: Config.parse_value(k, v) for k, v in config.items()}
+    except ConfigError as err:
+        raise ConfigError(f"params: config: {err}") from None
     cells = {}
     for q in QUESTIONS.values():
         for arm in q.arms:
@@ -229,7 +234,7 @@ def spec(sweep: str, params: dict) -> dict:
                     continue
                 fields = dict(arm.set)
                 if arm.budget != 1:
-                    fields["eps_decay_episodes"] = config["eps_decay_episodes"] * arm.budget
+                    fields["eps_decay_episodes"] = parsed["eps_decay_episodes"] * arm.budget
                 cell = {"name": name, "variant": arm.variant, "scenario": s, "seeds": seeds[q.seeds]}
                 cell["episodes"] = episodes * arm.budget
                 if fields:
@@ -244,9 +249,9 @@ def main(argv: list[str] | None = None) -> int:
     import yaml
 
     ap = argparse.ArgumentParser(
-        prog="python -m aqrr.study.questions",
+        prog="python -m aqrr.study.sensitivity.questions",
         description="Write the SPEC of one sensitivity sweep (for `aqrr sweep`) from the questions declared "
-        "in aqrr/study/questions.py and the sizes in params.yaml's `sensitivity`.",
+        "in aqrr/study/sensitivity/questions.py and the sizes in params.yaml's `sensitivity`.",
     )
     ap.add_argument("sweep", help=f"one of: {', '.join(sweeps())}")
     ap.add_argument("--params", default="params.yaml", help="the study's params file (default: params.yaml)")

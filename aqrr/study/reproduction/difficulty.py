@@ -5,7 +5,7 @@ over the straight line from start to goal. A detour of 1 means the straight line
 Only scenarios whose greedy evaluation runs on many maps (`Scenario.draws_map_seeds`) are split; a one-map
 scenario has a single detour. The maps are binned at `DETOUR_EDGES`; per bin the report gives every
 variant's success rate (per training, CI over trainings) and median optimality ratio (clustered CI, as in
-`aqrr.study.tables.greedy_evaluation`), and the method minus the baseline per bin with paired CIs over
+`tables.greedy_evaluation`), and the method minus the baseline per bin with paired CIs over
 seeds: in success rate, and in the per-training median optimality ratio over the bin's successful episodes
 (a seed where either variant succeeded on none of the bin's maps drops out, and n says so).
 """

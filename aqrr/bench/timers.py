@@ -59,7 +59,7 @@ def learner_timer(
     warm-up, and returns (agent-updates/s, target-cache net-rows per update): two runs from the same start,
     one `steps` longer; their difference is timed (runs are deterministic), so start-up and warm-up
     cancel."""
-    from aqrr.learning.loop import train
+    from aqrr.learning.training import train
 
     cfg = preset(name)
     if learning_starts is not None:

@@ -1,7 +1,9 @@
 """Whether a bench run's figures can be trusted (two checks on the matmul reference: did extra threads scale,
-did the host keep its speed) and what the figures say about issue 3's targets."""
+did the host keep its speed) and what the figures say about the learner's targets (aqrr.bench.targets)."""
 
 from __future__ import annotations
+
+from aqrr.bench.targets import target
 
 SHARED_CORES_SCALING = 0.8
 """Below this fraction of its extra threads (1.6× for two threads over one), the multi-thread matmul reference
@@ -52,17 +54,16 @@ def host_drift_warning(start: dict[int, float], end: dict[int, float], threads: 
     return None
 
 
-TARGETS = (("over_e1", 15.0), ("over_sb3", 15.0), ("flop_utilization", 0.40))
-"""Issue 3's targets for `aqrr` at E = 100: at least 15x its own E = 1 loop, at least 15x SB3 DQN single-seed,
-at least 40% FLOP utilisation."""
+LEARNER_TARGETS = tuple(target(n) for n in ("over_e1", "over_sb3", "flop_utilization"))
+"""The targets read off `aqrr` at E = 100 with the most workers measured."""
 
 
 def target_verdicts(report: dict, workers: int, quick: bool = False) -> list[dict]:
-    """Each of TARGETS read off a finished `report` for `aqrr` at E = 100 with `workers` processes: the value
-    (the medians' ratio, or the row's FLOP utilisation), for the ratios also the median of the rounds' ratios,
-    and whether each reaches the threshold (None where it was not measured, e.g. SB3 not installed). A --quick
-    run, or one with `cores_look_shared` or `host_speed_changed` set, is marked not `counted`: the first is a
-    sanity check, not a measurement, and the others' rows do not compare."""
+    """Each of LEARNER_TARGETS read off a finished `report` for `aqrr` at E = 100 with `workers` processes:
+    the value (the medians' ratio, or the row's FLOP utilisation), for the ratios also the median of the
+    rounds' ratios, and whether each reaches the threshold (None where it was not measured, e.g. SB3 not
+    installed). A --quick run, or one with `cores_look_shared` or `host_speed_changed` set, is marked not
+    `counted`: the first is a sanity check, not a measurement, and the others' rows do not compare."""
     suffix = "" if workers == 1 else f"_workers{workers}"
     row = next(
         (r for r in report["results"] if (r["preset"], r["seeds"], r["workers"]) == ("aqrr", 100, workers)),
@@ -70,7 +71,8 @@ def target_verdicts(report: dict, workers: int, quick: bool = False) -> list[dic
     )
     counted = not (quick or report["cores_look_shared"] or report["host_speed_changed"])
     verdicts = []
-    for name, at_least in TARGETS:
+    for t in LEARNER_TARGETS:
+        name = t.name
         if name == "flop_utilization":
             value, of_rounds = (row["flop_utilization"] if row else None), None
         else:
@@ -80,11 +82,11 @@ def target_verdicts(report: dict, workers: int, quick: bool = False) -> list[dic
             {
                 "target": name,
                 "workers": workers,
-                "at_least": at_least,
+                "at_least": t.threshold,
                 "value": value,
-                "met": None if value is None else value >= at_least,
+                "met": t.met(value),
                 "median_of_rounds": of_rounds,
-                "met_by_median_of_rounds": None if of_rounds is None else of_rounds >= at_least,
+                "met_by_median_of_rounds": t.met(of_rounds),
                 "counted": counted,
             }
         )

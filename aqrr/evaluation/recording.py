@@ -1,5 +1,6 @@
-"""Rerun recordings (.rrd): one per (scenario, variant) train stage, and the report's greedy paths of every
-variant. Open one with ``rerun <file>.rrd``; each carries a blueprint, so the viewer opens on a set layout.
+"""Rerun recordings (.rrd) of a train stage: one per (scenario, variant). Open one with
+``rerun <file>.rrd``; it carries a blueprint, so the viewer opens on a set layout. The report's recording of
+every variant's greedy paths (`aqrr.study.reproduction.greedy_recording`) draws with the helpers here.
 
 Entity layout of a train stage's recording (``write_recording``):
 
@@ -19,16 +20,11 @@ Greedy paths are drawn in the variant's colour (``variants.color``, as in the re
 trajectories in a lighter tint of it. Each traced episode has its own entity path, so a dataframe view
 indexed by ``step`` never collapses two episodes onto one row. The point per step plus one strip per
 episode keeps the file linear in the number of steps (a strip that grows every step would make it quadratic).
-
-The greedy-paths recording (``write_greedy_paths``) holds, per scenario, ``<scenario>/map/...`` and
-``<scenario>/<variant>`` for a one-map scenario, ``<scenario>/map_<seed>/{map/...,<variant>}`` for the first
-held-out maps of one that draws maps; a variant's entity holds one strip per seed, in seed order, labelled
-with the seed (shown on hover). One entity per seed would cost a chunk each: four times the file's size.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +35,6 @@ from matplotlib.colors import to_hex, to_rgb
 
 from aqrr.learning import variants
 from aqrr.world.geometry import WORLD_SIZE
-from aqrr.world.scenarios import SCENARIOS
 from aqrr.world.scenarios import scenario as get_scenario
 
 FIXED = -1  # map_seed of a one-map scenario's map in evaluation tables
@@ -74,12 +69,12 @@ def _tint(rgb: list[int], amount: float = 0.55) -> list[int]:
     return [round(c + (255 - c) * amount) for c in rgb]
 
 
-def _colour_name(name: str) -> str:
+def colour_name(name: str) -> str:
     hexa = to_hex(variants.color(name) or FALLBACK_COLOR)
     return f"{_COLOUR_NAMES.get(hexa, 'colour')} {hexa}"
 
 
-def _new_stream(path: Path, app: str, blueprint: rrb.Blueprint) -> rr.RecordingStream:
+def new_stream(path: Path, app: str, blueprint: rrb.Blueprint) -> rr.RecordingStream:
     # One application id per layout: the viewer keeps a blueprint per application id, so recordings that
     # shared one would open on whichever layout the viewer saw first.
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -91,7 +86,7 @@ def _new_stream(path: Path, app: str, blueprint: rrb.Blueprint) -> rr.RecordingS
     return rec
 
 
-def _log_map(rec: rr.RecordingStream, root: str, obstacles, start, goal) -> None:
+def log_map(rec: rr.RecordingStream, root: str, obstacles, start, goal) -> None:
     obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
     rec.log(
         f"{root}/obstacles",
@@ -105,7 +100,7 @@ def _log_map(rec: rr.RecordingStream, root: str, obstacles, start, goal) -> None
 def _log_trace(rec: rr.RecordingStream, trace: dict, with_map: bool, rgb: list[int]) -> str:
     group = f"train/seed_{trace['seed']:03d}/episode_{trace['episode']:03d}"
     if with_map:
-        _log_map(rec, f"{group}/map", trace["obstacles"], trace["start"], trace["goal"])
+        log_map(rec, f"{group}/map", trace["obstacles"], trace["start"], trace["goal"])
     pos = np.asarray(trace["positions"], dtype=float).reshape(-1, 2)
     steps = np.arange(len(pos))
     g0 = int(trace["global_step_start"])
@@ -152,7 +147,7 @@ def _log_curves(rec: rr.RecordingStream, episodes: pd.DataFrame, variant: str) -
         )
 
 
-def _map_view(contents: str | list[str], name: str) -> rrb.Spatial2DView:
+def map_view(contents: str | list[str], name: str) -> rrb.Spatial2DView:
     # The origin stays at "/" so that the y-up transform of the spatial root applies (a view draws in its
     # origin's own frame, which that root's transform would otherwise define).
     return rrb.Spatial2DView(
@@ -164,21 +159,21 @@ def _eval_root(scenario: str, map_seed: int) -> str:
     return f"eval/map_{scenario}" if map_seed == FIXED else f"eval/map_{map_seed}"
 
 
-def _map_title(scenario: str, map_seed: int) -> str:
+def map_title(scenario: str, map_seed: int) -> str:
     return f"{scenario} map" if map_seed == FIXED else f"held-out map {map_seed}"
 
 
 def _train_blueprint(scenario: str, map_seeds: list[int], traces: Sequence[dict]) -> rrb.Blueprint:
     """Maps large and first (greedy paths on the first map in front), then the text, return and ε."""
     tabs = [
-        _map_view(f"/{_eval_root(scenario, m)}/**", f"greedy paths · {_map_title(scenario, m)}")
+        map_view(f"/{_eval_root(scenario, m)}/**", f"greedy paths · {map_title(scenario, m)}")
         for m in map_seeds
     ]
     if traces and not get_scenario(scenario).draws_map_seeds:
-        tabs.append(_map_view("/train/**", "training trajectories"))
+        tabs.append(map_view("/train/**", "training trajectories"))
     elif traces:  # every traced episode ran on its own map
         episodes = [
-            _map_view(
+            map_view(
                 f"/train/seed_{t['seed']:03d}/episode_{t['episode']:03d}/**",
                 f"seed {t['seed']}, ep. {t['episode']}",
             )
@@ -214,7 +209,7 @@ def _train_text(scenario: str, variant: str, traces, episodes: pd.DataFrame, eva
 {seeds} trainings (seeds) × {n_ep} episodes. The maps are drawn y-up, as in the report's figures: x right,
 y up, metres; start yellow, goal red, obstacles grey.
 
-- **Greedy paths** (`eval/`, {_colour_name(variant)}, the variant's colour in the report): every seed's final
+- **Greedy paths** (`eval/`, {colour_name(variant)}, the variant's colour in the report): every seed's final
   network acting greedily on {maps}, one tab per map.
 - **Training trajectories** (`train/`, a lighter tint of that colour; last tab): seeds {traced_seeds} at
   episodes {traced_eps}, the robot one point per step.
@@ -253,7 +248,7 @@ def write_recording(
     path = Path(path)
     map_seeds = list(dict.fromkeys(int(m) for m in eval_table["map_seed"]))[:eval_maps_logged]
     blueprint = _train_blueprint(scenario, map_seeds, traces)
-    rec = _new_stream(path, f"aqrr-{scenario}-{variant}", blueprint)
+    rec = new_stream(path, f"aqrr-{scenario}-{variant}", blueprint)
     rgb = variant_rgb(variant)
     text = _train_text(scenario, variant, traces, episodes, eval_table, map_seeds)
     rec.log("about", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
@@ -263,14 +258,14 @@ def write_recording(
     fixed = not get_scenario(scenario).draws_map_seeds  # one map for every episode: logged once
     if fixed and traces:
         t = traces[0]
-        _log_map(rec, "train/map", t["obstacles"], t["start"], t["goal"])
+        log_map(rec, "train/map", t["obstacles"], t["start"], t["goal"])
     for trace in traces:
         _log_trace(rec, trace, with_map=not fixed, rgb=rgb)
 
     for map_seed in map_seeds:
         root = _eval_root(scenario, map_seed)
         m = get_map(scenario, None if map_seed == FIXED else map_seed)
-        _log_map(rec, f"{root}/map", m.obstacles, m.start, m.goal)
+        log_map(rec, f"{root}/map", m.obstacles, m.start, m.goal)
         for i in np.flatnonzero(eval_table["map_seed"].to_numpy() == map_seed):
             seed = int(eval_table["seed"].iloc[i])
             strip = np.asarray(eval_paths[i], dtype=np.float32)
@@ -283,124 +278,6 @@ def write_recording(
     _log_curves(rec, episodes, variant)
     rec.flush()
     rec.disconnect()  # finalises the file (writes its footer)
-    return path
-
-
-# --- the report's recording: every variant's final greedy paths -----------------------------------------
-
-
-def _eval_of(run) -> tuple[pd.DataFrame, Sequence[np.ndarray]]:
-    """(eval_table, eval_paths) of a pair or of a run as the report loads it (``.eval``, ``.eval_paths``)."""
-    return tuple(run) if isinstance(run, tuple | list) else (run.eval, run.eval_paths)
-
-
-def _greedy_maps(runs: Mapping, maps_per_scenario: int) -> dict[str, list[int]]:
-    """Per scenario in registry order, the map seeds to draw: its one map, or its first held-out maps."""
-    out: dict[str, list[int]] = {}
-    for scenario in [s for s in SCENARIOS if any(k[0] == s for k in runs)]:
-        seen = [_eval_of(r)[0]["map_seed"] for (s, _), r in runs.items() if s == scenario]
-        seeds = list(dict.fromkeys(int(m) for col in seen for m in col))
-        out[scenario] = [FIXED] if FIXED in seeds else sorted(seeds)[:maps_per_scenario]
-    return out
-
-
-def _greedy_root(scenario: str, map_seed: int) -> str:
-    return scenario if map_seed == FIXED else f"{scenario}/map_{map_seed}"
-
-
-def _greedy_blueprint(maps: dict[str, list[int]]) -> rrb.Blueprint:
-    """One tab per scenario, the one-map scenarios first (the fixed map opens), then the text."""
-    tabs = []
-    for scenario, seeds in sorted(maps.items(), key=lambda kv: kv[1] != [FIXED]):
-        views = [_map_view(f"/{_greedy_root(scenario, m)}/**", _map_title(scenario, m)) for m in seeds]
-        tabs.append(views[0] if len(views) == 1 else rrb.Grid(*views, name=f"{scenario}: held-out maps"))
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Tabs(*tabs, active_tab=0),
-            rrb.TextDocumentView(origin="/about", name="about this recording"),
-            column_shares=[3, 1],
-        ),
-        rrb.TimePanel(state="hidden"),  # static paths only: no timeline to show
-        collapse_panels=True,
-    )
-
-
-def _greedy_text(runs: Mapping, maps: dict[str, list[int]]) -> str:
-    shown = [v for v in variants.VARIANTS if any(k[1] == v for k in runs)]
-    shown += sorted({k[1] for k in runs} - set(shown))
-    lines = [f"- **{variants.label(v)}** (`{v}`): {_colour_name(v)}" for v in shown]
-    where = [
-        f"- `{s}/`: {get_scenario(s).title}, "
-        + ("its one map" if seeds == [FIXED] else f"the first {len(seeds)} held-out maps (one per view)")
-        for s, seeds in maps.items()
-    ]
-    return "\n".join(
-        [
-            "# Final greedy paths of every variant",
-            "",
-            "Every seed's final network acting greedily (no exploration), one line per seed, drawn y-up",
-            "as in the report's figures (start yellow, goal red, obstacles grey). Each variant has its own",
-            "entity (`<map>/<variant>`, one line per seed; hover a line for its seed): hide or show a",
-            "variant with its eye icon in the blueprint panel (top left).",
-            "",
-            *where,
-            "",
-            "Colours, as in the report's figures:",
-            "",
-            *lines,
-        ]
-    )
-
-
-def write_greedy_paths(
-    path: str | Path,
-    runs: Mapping[tuple[str, str], object],
-    *,
-    maps_per_scenario: int = 6,
-    get_map: Callable | None = None,
-) -> Path:
-    """Write every variant's final greedy paths, all seeds, on each scenario's maps; return the path.
-
-    ``runs`` maps (scenario, variant) to ``(eval_table, eval_paths)`` (rows aligned) or to a run with
-    ``.eval`` and ``.eval_paths`` (``aqrr.study.report.load_study``). A one-map scenario is drawn on its map,
-    one that draws maps on its first ``maps_per_scenario`` held-out maps. Paths are float32 and static, so
-    the study's 7 variants x 100 seeds x 7 maps stay a few MB, small enough for git.
-    """
-    if get_map is None:
-        from aqrr.world.scenarios import make_map as get_map
-    path = Path(path)
-    maps = _greedy_maps(runs, maps_per_scenario)
-    rec = _new_stream(path, "aqrr-greedy-paths", _greedy_blueprint(maps))
-    rec.log("about", rr.TextDocument(_greedy_text(runs, maps), media_type=rr.MediaType.MARKDOWN), static=True)
-    for scenario, seeds in maps.items():
-        rec.log(scenario, Y_UP, static=True)
-        for map_seed in seeds:
-            root = _greedy_root(scenario, map_seed)
-            m = get_map(scenario, None if map_seed == FIXED else map_seed)
-            _log_map(rec, f"{root}/map", m.obstacles, m.start, m.goal)
-        for (s, variant), run in runs.items():
-            if s != scenario:
-                continue
-            table, paths = _eval_of(run)
-            if len(table) != len(paths):
-                raise ValueError(f"{s}/{variant}: {len(table)} eval rows but {len(paths)} paths")
-            on_map, seed_of = table["map_seed"].to_numpy(), table["seed"].to_numpy()
-            for map_seed in seeds:
-                rows = sorted(np.flatnonzero(on_map == map_seed), key=lambda i: seed_of[i])
-                strips = [np.asarray(paths[i], dtype=np.float32) for i in rows]
-                rec.log(
-                    f"{_greedy_root(scenario, map_seed)}/{variant}",
-                    rr.LineStrips2D(
-                        strips,
-                        colors=variant_rgb(variant),
-                        radii=GREEDY_WIDTH,
-                        labels=[f"{variants.label(variant)}, seed {seed_of[i]}" for i in rows],
-                        show_labels=False,
-                    ),
-                    static=True,
-                )
-    rec.flush()
-    rec.disconnect()
     return path
 
 

@@ -1,4 +1,4 @@
-"""Each sensitivity question's answer, computed from the loaded cells (`aqrr.study.sensitivity`): a test of
+"""Each sensitivity question's answer, computed from the loaded cells (`cells`): a test of
 its explanation with a 95% CI, the verdict the CI gives, and a paragraph of one or two sentences per
 scenario.
 
@@ -19,8 +19,8 @@ import pandas as pd
 
 from aqrr.learning import variants
 from aqrr.study import paired, stats
-from aqrr.study.questions import QUESTIONS
-from aqrr.study.sensitivity import METRICS, Sensitivity
+from aqrr.study.sensitivity.cells import METRICS, Sensitivity
+from aqrr.study.sensitivity.questions import QUESTIONS
 
 VERDICTS = ("supported", "no difference", "not supported", "not testable here")
 
@@ -302,4 +302,4 @@ ANSWERS: dict[str, Callable[[Sensitivity], Answer]] = {
     "budget": budget,
     "shaping": shaping,
 }
-"""One answer per question of `aqrr.study.questions.QUESTIONS` (a test holds the keys equal)."""
+"""One answer per question of `questions.QUESTIONS` (a test holds the keys equal)."""

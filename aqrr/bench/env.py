@@ -88,14 +88,26 @@ def detour_summary(scenario: str, map_seeds) -> dict:
     }
 
 
-if __name__ == "__main__":  # pragma: no cover
-    import sys
+def main(argv=None) -> int:
+    import argparse
 
-    if "--detours" in sys.argv:
+    p = argparse.ArgumentParser(
+        prog="python -m aqrr.bench.env",
+        description="The vector env's env-steps/s (100 sub-envs, random actions, autoresets) on every "
+        "scenario and without resets, then map generation's time per map. What each figure means: "
+        "docs/speed.md.",
+    )
+    p.add_argument("--detours", action="store_true", help="print the maps' detour statistics instead")
+    if p.parse_args(argv).detours:
         print(detour_summary("random", range(2000)))
         print(detour_summary("blocked", range(300)))
-        raise SystemExit
+        return 0
     for sc in SCENARIOS:
         print(benchmark_env(scenario=sc))
     print(benchmark_env(scenario="random", collision_terminates=False))
     print(benchmark_maps())
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,6 +1,6 @@
-"""reports/sensitivity.md and reports/sensitivity/ (tables as Markdown and CSV, figures as PNG), from the
-loaded cells (`aqrr.study.sensitivity`) and the answers (`aqrr.study.answers`); notebooks/sensitivity.py
-calls `write_report`. Every number in the text comes from the cells; the template is
+"""The sensitivity report: reports/sensitivity.md and reports/sensitivity/ (tables as Markdown and CSV,
+figures as PNG), from the loaded cells (`cells`) and the answers (`answers`); notebooks/sensitivity.py calls
+`write_sensitivity_report`. Every number in the text comes from the cells; the template is
 aqrr/data/sensitivity.md.j2.
 """
 
@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 
 from aqrr.learning import variants
-from aqrr.study import answers, paired, sensitivity
-from aqrr.study.questions import QUESTIONS, REFERENCE, sweeps
-from aqrr.study.report import render_template
-from aqrr.study.tables import Options
+from aqrr.study import paired
+from aqrr.study.options import Options
+from aqrr.study.sensitivity import answers, cells
+from aqrr.study.sensitivity.questions import QUESTIONS, REFERENCE, sweeps
+from aqrr.study.templating import render_template
 
 TEMPLATE = "data/sensitivity.md.j2"
 FOLDER = "sensitivity"
@@ -33,23 +34,23 @@ def _closing_rows(found: dict[str, answers.Answer], survive: dict) -> list[dict]
     rows = []
     for name, a in found.items():
         q = QUESTIONS[name]
-        cells = []
+        marked = []
         for s in q.scenarios:
             held = survive.get((name, s)) or a.verdicts[s] in ("no difference", "not testable here")
-            cells.append(f"{a.verdicts[s]} ({s}{'' if held else ', not after Holm'})")
+            marked.append(f"{a.verdicts[s]} ({s}{'' if held else ', not after Holm'})")
         evidence = "; ".join(f"{s}: {a.pairs[s].fmt(4)}" for s in q.scenarios)
         rows.append(
             {"question": name, "explanation": q.explanation, "test": a.test}
-            | {"evidence": evidence, "verdicts": "; ".join(cells)}
+            | {"evidence": evidence, "verdicts": "; ".join(marked)}
         )
     return rows
 
 
-def _seeds(sens: sensitivity.Sensitivity, sweep: str) -> int:
+def _seeds(sens: cells.Sensitivity, sweep: str) -> int:
     return max((len(f) for (sw, _), f in sens.cells.items() if sw == sweep), default=0)
 
 
-def timing(sens: sensitivity.Sensitivity) -> list[dict]:
+def timing(sens: cells.Sensitivity) -> list[dict]:
     """Per sweep: its cells, their summed cell minutes, and its wall minutes from the first cell's start to
     the last one's finish (what the sweep took, but for starting Ray); then the total."""
     rows = []
@@ -62,7 +63,7 @@ def timing(sens: sensitivity.Sensitivity) -> list[dict]:
     return rows + [{"sweep": "all", **total, "cells": int(total["cells"])}]
 
 
-def _sizes(sens: sensitivity.Sensitivity) -> dict:
+def _sizes(sens: cells.Sensitivity) -> dict:
     return {
         "cells": len(sens.cells),
         "per_sweep": {sw: sum(1 for k in sens.cells if k[0] == sw) for sw in sweeps()},
@@ -73,7 +74,9 @@ def _sizes(sens: sensitivity.Sensitivity) -> dict:
     }
 
 
-def write_report(runs: str | Path, out: str | Path, opt: Options, started: float | None = None) -> Path:
+def write_sensitivity_report(
+    runs: str | Path, out: str | Path, opt: Options, started: float | None = None
+) -> Path:
     """Load every cell under ``runs`` (runs/sensitivity), write the tables and figures under
     ``out``/sensitivity/ and the report ``out``/sensitivity.md; return the report's path."""
     import matplotlib.pyplot as plt
@@ -83,15 +86,15 @@ def write_report(runs: str | Path, out: str | Path, opt: Options, started: float
     folder = out / FOLDER
     (folder / "tables").mkdir(parents=True, exist_ok=True)
     (folder / "figures").mkdir(parents=True, exist_ok=True)
-    sens = sensitivity.load(runs, opt)
+    sens = cells.load(runs, opt)
     found = {name: answer(sens) for name, answer in answers.ANSWERS.items()}
     sections, tests = [], {}
     for name, q in QUESTIONS.items():
-        df = sensitivity.table(sens, q)
+        df = cells.table(sens, q)
         df.to_csv(folder / "tables" / f"{name}.csv", index=False)
-        md = sensitivity.table_markdown(df, q)
+        md = cells.table_markdown(df, q)
         (folder / "tables" / f"{name}.md").write_text(md + "\n")
-        fig = sensitivity.figure(sens, q)
+        fig = cells.figure(sens, q)
         fig.savefig(folder / "figures" / f"{name}.png", dpi=110)
         plt.close(fig)
         a = found[name]
@@ -101,7 +104,7 @@ def write_report(runs: str | Path, out: str | Path, opt: Options, started: float
                 "name": name,
                 "title": q.title,
                 "explanation": q.explanation,
-                "metric": sensitivity.METRICS[q.metric],
+                "metric": cells.METRICS[q.metric],
                 "figure": f"{FOLDER}/figures/{name}.png",
                 "table": md,
                 "answer": a.text,

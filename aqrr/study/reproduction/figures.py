@@ -1,6 +1,6 @@
-"""The report's figures, from a loaded study (aqrr.study.report.load_study).
+"""The report's figures, from a loaded study (aqrr.study.reproduction.report.load_study).
 
-Kept apart from aqrr.study.plotting, which the train notebook uses too: the train stages depend on that
+Kept apart from aqrr.evaluation.plotting, which the train notebook uses too: the train stages depend on that
 module, so a change to a report figure here does not retrain the study.
 """
 
@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from aqrr.evaluation.plotting import plot_learning_curves, plot_paths_on_map
 from aqrr.learning import variants
-from aqrr.study.plotting import plot_learning_curves, plot_paths_on_map
 from aqrr.world.scenarios import SCENARIOS, study_scenarios
 
 
@@ -50,7 +50,7 @@ def figure_one_map_paths(study, scenario: str, seed: int = 0):
     plot_paths_on_map(
         ax,
         m,
-        # A one-map scenario's evaluation rows name no map: map_seed -1 (aqrr.study.evaluate).
+        # A one-map scenario's evaluation rows name no map: map_seed -1 (aqrr.evaluation.greedy).
         {v: p for v, r in runs.items() if (p := _eval_path(r, seed, -1)) is not None},
         title=f"{scenario} map, greedy paths of training seed {seed}",
     )

@@ -1,5 +1,5 @@
 """The figures the train notebook and the report share: learning curves and paths on a map, drawn onto a
-given axis (the report's own figures of a whole study are in aqrr.study.figures).
+given axis (the report's own figures of a whole study are in aqrr.study.reproduction.figures).
 
 Only the object-oriented matplotlib API is used on the axes, as in aqrr.world.render.
 """
@@ -8,16 +8,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from aqrr.evaluation.summary import mean_band
 from aqrr.learning import variants
 
 
 def plot_learning_curves(ax, runs: dict, seed: int = 0, n_resamples: int = 2000):
     """Return per episode: mean over seeds with a 95% bootstrap band, one line per variant (Figs. 6/9)."""
-    from aqrr.study import stats
-
     for v, episodes in runs.items():
         wide = episodes.pivot(index="seed", columns="episode", values="return").to_numpy()
-        mean, low, high = stats.mean_band(wide, seed=seed, n_resamples=n_resamples)
+        mean, low, high = mean_band(wide, seed=seed, n_resamples=n_resamples)
         x = np.arange(wide.shape[1])
         ax.plot(x, mean, color=variants.color(v), label=variants.label(v), lw=1.3)
         ax.fill_between(x, low, high, color=variants.color(v), alpha=0.2, lw=0)
@@ -53,6 +52,3 @@ def plot_paths_on_map(ax, m, paths: dict[str, np.ndarray], title: str | None = N
     if title:
         ax.set_title(title, fontsize=9)
     return ax
-
-
-# --- the report's figures ----------------------------------------------------------------------------

@@ -1,5 +1,6 @@
-"""The sensitivity report (reports/sensitivity.md): each question of `aqrr.study.questions` as a figure, a
-table and an answer computed from the cells that `aqrr sweep` wrote under runs/sensitivity/.
+"""The sensitivity study's cells, as `aqrr sweep` wrote them under runs/sensitivity/: loaded into one
+per-training frame each, and shown per question of `questions` as a table and a figure (`report` writes
+them; `answers` computes the answers from the same cells).
 
 Measures are the main report's (`aqrr.study.trainings.per_training`: the last ``last`` episodes of each
 training), plus the greedy evaluation per training: the share of its evaluation maps it reached the goal
@@ -17,13 +18,13 @@ import numpy as np
 import pandas as pd
 
 from aqrr.learning import variants
-from aqrr.learning.rundir import RunDir
+from aqrr.learning.rundir import SWEEP_MARKER, RunDir
 from aqrr.study import paired, stats
-from aqrr.study.questions import QUESTIONS, Arm, Question, cell_of
-from aqrr.study.tables import Options
+from aqrr.study.options import Options
+from aqrr.study.sensitivity.questions import QUESTIONS, Arm, Question, cell_of
 from aqrr.study.trainings import per_training
 
-MARKER = "sweep.json"  # aqrr.commands.sweep's, without importing Ray
+MARKER = SWEEP_MARKER
 METRICS = {
     "average_reward_per_step": "reward per step",
     "success": "success rate",

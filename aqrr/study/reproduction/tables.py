@@ -1,5 +1,5 @@
-"""The report's tables, computed from a study's runs (see `aqrr.study.report`); the paper's claims checked
-against them are in `aqrr.study.claims`.
+"""The report's tables, computed from a study's runs (see `report`); the paper's claims checked
+against them are in `claims`.
 
 Metric definitions (paper §4.1(4); see docs/study.md for the reasoning):
 - one *training* is one seed's 100 episodes; every figure in Tables 2/3 is a mean over trainings with a 95%
@@ -13,12 +13,11 @@ The scenarios (the main study's, `study_scenarios`) and variants come from their
 (`aqrr.world.scenarios.SCENARIOS`,
 `aqrr.learning.variants.VARIANTS`), read when a table is made, so one registered later has its rows too.
 A study is a dict (scenario, variant) -> run, where a run has .episodes, .metrics, .eval, .stage and
-.notebook (`aqrr.study.report.Run`).
+.notebook (`report.Run`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from importlib import resources
 
 import numpy as np
@@ -26,6 +25,7 @@ import pandas as pd
 
 from aqrr.learning import variants
 from aqrr.study import paired, stats
+from aqrr.study.options import Options
 from aqrr.study.trainings import STREAK, per_training
 from aqrr.world.scenarios import SCENARIOS, study_scenarios
 
@@ -63,18 +63,6 @@ METRIC_LABELS = {
 }
 POOLED = "both"
 """The scenario column of the ablation rows pooled over every scenario."""
-
-
-@dataclass
-class Options:
-    last: int = 10
-    n_resamples: int = stats.N_RESAMPLES
-    seed: int = 0
-    random_maps_shown: int = 6
-
-    @property
-    def boot(self) -> dict:
-        return {"n_resamples": self.n_resamples, "seed": self.seed}
 
 
 def p_better_column() -> str:

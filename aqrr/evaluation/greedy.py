@@ -10,9 +10,13 @@ import numpy as np
 import pandas as pd
 import torch
 
-from aqrr.learning.config import ConfigError, check_device
+from aqrr.errors import ConfigError
+from aqrr.learning.config import check_device
 from aqrr.learning.nets import q_values
-from aqrr.learning.rundir import RunDir
+from aqrr.learning.rundir import CONFIG, RunDir
+
+EVAL_MAPS = 100
+"""Held-out maps a scenario that draws maps is evaluated on unless told otherwise (params.yaml: eval.maps)."""
 
 
 @dataclass
@@ -30,23 +34,47 @@ def load_weights(run_dir: str | Path, device="cpu") -> dict:
     return RunDir(run_dir).read_weights(device)
 
 
+def run_scenario(run_dir) -> str:
+    """The scenario a run was trained on, from its run record."""
+    path = Path(run_dir) / CONFIG
+    if not path.exists():
+        raise ConfigError(f"{run_dir} is not a run directory (no {CONFIG})")
+    try:
+        return RunDir(run_dir).read_config()["scenario"]
+    except (ConfigError, KeyError, TypeError):
+        raise ConfigError(f"{path} is not a run record of aqrr train (no scenario in it)") from None
+
+
 def evaluate(
     run_dir,
-    scenario: str = "fixed",
+    scenario: str | None = None,
     map_seeds=None,
     device: str = "cpu",
     max_steps: int | None = None,
     weights: dict | None = None,
+    training_maps: bool = False,
 ) -> EvalResult:
-    """Run every seed's greedy policy once on each map: the fixed map, or the random maps of map_seeds."""
+    """Run every seed's greedy policy once on each map of `scenario` (default: the run's own). A scenario
+    that draws maps runs on `map_seeds`, by default its first EVAL_MAPS held-out maps; seeds that training
+    draws from too (below 2**31) only with training_maps=True."""
     from aqrr.world.env import REWARD_PROGRESS_SCALE, PathPlanningVectorEnv
     from aqrr.world.geometry import shortest_path
+    from aqrr.world.scenarios import HELD_OUT_BASE
     from aqrr.world.scenarios import scenario as get_scenario
 
+    scenario = scenario or run_scenario(run_dir)
     sc = get_scenario(scenario)
+    if sc.draws_map_seeds and map_seeds is None:
+        map_seeds = sc.eval_map_seeds(EVAL_MAPS)
     if sc.draws_map_seeds and not map_seeds:
         raise ConfigError(f"scenario {scenario!r} needs map seeds to evaluate on")
     map_list = [int(m) for m in map_seeds] if sc.draws_map_seeds else [-1]
+    seen = [m for m in map_list if m < HELD_OUT_BASE] if sc.draws_map_seeds else []
+    if seen and not training_maps:
+        raise ConfigError(
+            f"map seed {seen[0]} is in the training range [0, 2**31): pass training_maps=True to evaluate "
+            f"on training maps, or use held-out ones (aqrr.world.scenarios: eval_map_seeds)"
+        )
     w = weights if weights is not None else load_weights(run_dir, device)
     params = [p.to(device) for p in w["params"]]
     seeds, cfg = w["seeds"], w["config"]

@@ -45,7 +45,7 @@ REQUIRED = ("name", "variant", "scenario", "seeds", "episodes")
 EVAL_KEYS = ("scenario", "maps")
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._=+-]{0,99}")
 """A cell's directory name: no slashes, no leading dot (DIR's own files start with one)."""
-_FIELDS = {f.name: str(f.type) for f in dataclasses.fields(Config)}
+_FIELDS = {f.name for f in dataclasses.fields(Config)}
 
 
 @dataclass(frozen=True)
@@ -87,9 +87,11 @@ class Cell:
         return SCENARIOS[self.eval_scenario].eval_map_seeds(self.eval_maps) if self.eval_maps else None
 
     def definition(self) -> dict:
+        # Float fields as floats: `set: {lr: 1}` and `{lr: 1.0}` train the same and are one cell.
+        run = dict(self.run_record(), config=self.config.canonical_dict())
         return {
             "format": HASH_FORMAT,
-            "run": self.run_record(),
+            "run": run,
             "trace_seeds": self.trace_seeds,
             "trace_episodes": self.trace_episodes,
             "eval": {"scenario": self.eval_scenario, "maps": self.eval_maps},
@@ -228,8 +230,7 @@ def build_cell(entry: dict, where: str) -> Cell:
     if "episodes" in overrides:
         raise ConfigError(f"{where}: give episodes as the cell's `episodes:`, not under `set:`")
     try:
-        values = {k: _coerce(k, v) for k, v in overrides.items()}
-        config = preset(variant).replace(episodes=episodes).replace(**values)
+        config = preset(variant).replace(episodes=episodes).with_values(overrides)
     except ConfigError as err:
         raise ConfigError(f"{where}: {err}") from None
     device = entry.get("device", "cpu")
@@ -271,49 +272,6 @@ def _eval(spec, scenario: str, where: str) -> tuple[str, int | None]:
     if not _is_int(maps) or maps < 1:
         raise ConfigError(f"{where}: eval: maps must be an integer >= 1, got {maps!r}")
     return name, maps
-
-
-def _coerce(field: str, value):
-    """A `set:` value as its config field's type (`X | None` takes null too). YAML gives typed values; a
-    string is read as `aqrr train --set` reads one (PyYAML reads 1e-3, without a dot, as a string)."""
-    if field not in _FIELDS:
-        raise ConfigError(f"unknown config field {field!r}; fields: {', '.join(_FIELDS)}")
-    kind = _FIELDS[field]
-    optional = kind.endswith("| None")
-    kind = kind.removesuffix("| None").strip()
-    if optional and (value is None or (isinstance(value, str) and value.lower() in ("none", "null"))):
-        return None
-    if isinstance(value, str) and kind != "str":
-        value = _from_text(field, kind, value)
-    if kind.startswith("tuple"):
-        if isinstance(value, (list, tuple)) and value and all(_is_int(v) for v in value):
-            return tuple(value)
-        raise ConfigError(f"{field}: expected a list of integers, got {value!r}")
-    ok = {
-        "bool": isinstance(value, bool),
-        "int": _is_int(value),
-        "float": isinstance(value, (int, float)) and not isinstance(value, bool),
-        "str": isinstance(value, str),
-    }.get(kind, False)
-    if not ok:
-        raise ConfigError(f"{field}: expected {kind}{' or null' if optional else ''}, got {value!r}")
-    return float(value) if kind == "float" else value
-
-
-def _from_text(field: str, kind: str, text: str):
-    try:
-        if kind == "bool":
-            return {"true": True, "false": False, "1": True, "0": False}[text.lower()]
-        if kind == "int":
-            return int(text)
-        if kind == "float":
-            return float(text)
-        if kind.startswith("tuple"):
-            return tuple(int(v) for v in text.split(","))
-    except (KeyError, ValueError):
-        shown = "comma-separated ints" if kind.startswith("tuple") else kind
-        raise ConfigError(f"{field}: cannot read {text!r} as {shown}") from None
-    return text
 
 
 # --- small checks ----------------------------------------------------------------------------------------

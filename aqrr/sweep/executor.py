@@ -1,184 +1,30 @@
-"""`aqrr sweep SPEC --out DIR`: the cells of a SPEC (aqrr.commands.sweep_spec), each one Ray task, on a local
-Ray or a cluster (docs/sweep.md).
+"""`aqrr sweep SPEC --out DIR`: the cells of a SPEC (aqrr.sweep.spec), each one Ray task (aqrr.sweep.cell),
+on a local Ray or a cluster (docs/sweep.md).
 
-A cell is `aqrr train` of all its seeds at once plus `aqrr evaluate`, written into DIR/<name>/ through
-aqrr.learning.rundir, and then `sweep.json`, its completion marker, holding the cell's hash: written last and
-atomically, so a directory without it, or with another hash, is never taken for a finished cell. A rerun
-keeps finished cells, finishes interrupted ones from their checkpoint and trains changed ones afresh.
-`run_cell` is all of that without Ray; the rest schedules it, shows progress and sums up.
+This is the driver's side: it keeps the cells that are complete, submits the others with their retries,
+shows progress, writes a failed cell's traceback, and prints the plan (--dry-run) or the summary table.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import re
 import shutil
-import socket
 import sys
 import tempfile
 import time
 import uuid
 from collections import Counter
-from contextlib import contextmanager, suppress
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-from aqrr.commands.sweep_spec import Cell, load_spec
 from aqrr.errors import ConfigError
-
-if TYPE_CHECKING:
-    from aqrr.learning.rundir import RunDir
-
-MARKER = "sweep.json"
-ERROR_FILE = "sweep-error.txt"
-TOKEN = ".sweep-token"
-"""DIR's file naming this sweep: a task that does not see it runs on a node that does not share DIR."""
-STARTS = ".sweep-starts"
-"""DIR's folder where each start of a cell's task (a retry starts it again) leaves an empty file: the bar's
-`running` and the table's `tries`. Ray tells a driver when a task ends but not when it starts; a file on the
-DIR every node shares costs nothing, where an actor would cost a worker process."""
-STATUS = {"fresh": "ran", "resume": "resumed", "evaluate": "evaluated"}
-
-
-# --- one cell, with or without Ray -----------------------------------------------------------------------
-
-
-def _rd():
-    """aqrr.learning.rundir, imported where used: it imports torch, which a Ray worker then loads inside its
-    first cell, where the time counts as the cell's (the marker's import_s) rather than as Ray's."""
-    from aqrr.learning import rundir
-
-    return rundir
-
-
-def _read_json(path: Path):
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def cell_state(cell: Cell, rundir: RunDir) -> str:
-    """What a run must do for `cell` in `rundir`: 'complete' (nothing), 'evaluate' (its training is there),
-    'resume' (from the checkpoint of the same run) or 'fresh'."""
-    marker = _read_json(rundir / MARKER)
-    if (
-        isinstance(marker, dict)
-        and marker.get("hash") == cell.config_hash()
-        and rundir.is_trained()
-        and rundir.has_eval()
-    ):
-        return "complete"
-    if _read_json(rundir / _rd().CONFIG) != cell.run_record():
-        return "fresh"
-    # A fresh cell clears the old files before it trains, and training writes its files only once it has
-    # finished: all of them beside this run's config.json are this run's finished training.
-    if rundir.is_trained():
-        return "evaluate"
-    return "resume" if rundir.has_checkpoint() else "fresh"
-
-
-def clear_outputs(rundir: RunDir) -> None:
-    """Remove every file a cell writes (nothing else), so no file of an older run survives beside new ones."""
-    rd = _rd()
-    for name in (*rd.TRAINING_FILES, rd.EVAL, rd.EVAL_PATHS, rd.STAGE, MARKER, ERROR_FILE):
-        (rundir / name).unlink(missing_ok=True)
-    rundir.clear_checkpoints()
-
-
-def run_cell(cell: Cell, cell_dir: str | Path, threads: int | None = None, extra: dict | None = None) -> dict:
-    """Train and evaluate `cell` into `cell_dir` as `aqrr train` + `aqrr evaluate` would, or finish what an
-    interrupted run left there; the marker last, with `extra` in it. Returns the marker (status 'skipped'
-    when the cell was complete already)."""
-    entered = time.time()
-    import torch  # imports timed as the cell's own: a worker's first cell pays them, as `aqrr train` does
-
-    from aqrr.learning.loop import train
-    from aqrr.study.evaluate import evaluate
-
-    if threads:
-        torch.set_num_threads(threads)
-    imported = time.time()
-    rundir = _rd().RunDir(cell_dir)
-    state = cell_state(cell, rundir)
-    if state == "complete":
-        rundir.clear_checkpoints()  # left by a run killed between its marker and this cleanup
-        return dict(_read_json(rundir / MARKER), status="skipped")
-    (rundir / MARKER).unlink(missing_ok=True)  # while it is reworked the directory must not look complete
-
-    def train_cell(resume: bool) -> None:
-        train(
-            cell.config,
-            list(cell.seeds),
-            scenario=cell.scenario,
-            out=rundir.path,
-            device=cell.device,
-            resume=resume,
-            progress=False,
-            trace_seeds=cell.trace_seeds,
-            trace_episodes=cell.trace_episodes,
-            workers=1,
-        )
-
-    t0 = time.perf_counter()
-    if state == "resume":
-        try:
-            train_cell(resume=True)
-        except ConfigError:  # a checkpoint of another run or format: --resume refuses it, so train afresh
-            state = "fresh"
-    if state == "fresh":
-        clear_outputs(rundir)
-        train_cell(resume=False)
-    t1 = time.perf_counter()
-    ev = evaluate(rundir.path, cell.eval_scenario, cell.map_seeds(), device=cell.device)
-    rundir.write_eval(ev.table, ev.paths)
-    t2 = time.perf_counter()
-    marker = {
-        "hash": cell.config_hash(),
-        "name": cell.name,
-        "status": STATUS[state],
-        "train_s": t1 - t0,
-        "eval_s": t2 - t1,
-        "import_s": imported - entered,
-        "started_at": entered,
-        "finished_at": time.time(),
-        "host": socket.gethostname(),
-        **(extra or {}),
-        "definition": cell.definition(),
-    }
-    _rd().atomic_write(rundir / MARKER, lambda p: p.write_text(json.dumps(marker, indent=2)))
-    rundir.clear_checkpoints()  # only a run cut short needs them, and they dwarf the results
-    return marker
-
+from aqrr.sweep.cell import cell_state, cell_task, rd, read_json
+from aqrr.sweep.spec import Cell, load_spec
 
 # --- Ray -------------------------------------------------------------------------------------------------
-
-
-def _cell_task(cell: Cell, cell_dir: str, token: str, threads: int) -> dict:
-    """A cell as a Ray task, on whichever node Ray picks."""
-    import ray
-
-    out = Path(cell_dir).parent
-    if _read_text(out / TOKEN) != token:
-        raise ConfigError(
-            f"{out} is not this sweep's directory on node {socket.gethostname()}: on a cluster, "
-            "--out must be on a filesystem every node shares, at the same path"
-        )
-    with suppress(OSError):  # progress is best effort: it must not fail the cell
-        (out / STARTS / f"{cell.name}@{uuid.uuid4().hex}").touch()
-    return run_cell(
-        cell, cell_dir, threads=threads, extra={"node": ray.get_runtime_context().get_node_id()[:8]}
-    )
-
-
-def _read_text(path: Path) -> str | None:
-    try:
-        return path.read_text()
-    except OSError:
-        return None
 
 
 @contextmanager
@@ -268,10 +114,10 @@ def dispatch(ray, cells: list[Cell], out: Path, cpus: int, retries: int, quiet: 
     from tqdm import tqdm
 
     token = uuid.uuid4().hex
-    shutil.rmtree(out / STARTS, ignore_errors=True)  # a killed sweep's
-    (out / STARTS).mkdir()
-    _rd().atomic_write(out / TOKEN, lambda p: p.write_text(token))
-    task = ray.remote(_cell_task)
+    shutil.rmtree(out / rd().SWEEP_STARTS, ignore_errors=True)  # a killed sweep's
+    (out / rd().SWEEP_STARTS).mkdir()
+    rd().atomic_write(out / rd().SWEEP_TOKEN, lambda p: p.write_text(token))
+    task = ray.remote(cell_task)
     refs = {}
     for cell in cells:
         options = dict(
@@ -316,14 +162,14 @@ def dispatch(ray, cells: list[Cell], out: Path, cpus: int, retries: int, quiet: 
             res.records.get(name, {})["tries"] = count
     finally:
         bar.close()
-        (out / TOKEN).unlink(missing_ok=True)
-        shutil.rmtree(out / STARTS, ignore_errors=True)
+        (out / rd().SWEEP_TOKEN).unlink(missing_ok=True)
+        shutil.rmtree(out / rd().SWEEP_STARTS, ignore_errors=True)
 
 
 def starts(out: Path) -> Counter[str]:
     """How often each cell's task has started, from DIR/.sweep-starts."""
     try:
-        return Counter(entry.rpartition("@")[0] for entry in os.listdir(out / STARTS))
+        return Counter(entry.rpartition("@")[0] for entry in os.listdir(out / rd().SWEEP_STARTS))
     except OSError:
         return Counter()
 
@@ -334,7 +180,7 @@ def _failed(cell: Cell, out: Path, err: BaseException, retries: int) -> dict:
     trace = re.sub(r"\x1b\[[0-9;]*m", "", getattr(err, "traceback_str", None) or str(err))  # Ray's colours
     cell_dir = out / cell.name
     cell_dir.mkdir(parents=True, exist_ok=True)
-    _rd().atomic_write(cell_dir / ERROR_FILE, lambda p: p.write_text(f"{line}\n\n{trace.strip()}\n"))
+    rd().atomic_write(cell_dir / rd().SWEEP_ERROR, lambda p: p.write_text(f"{line}\n\n{trace.strip()}\n"))
     return {"name": cell.name, "status": "failed", "error": line}
 
 
@@ -346,10 +192,10 @@ def run_sweep(cells: list[Cell], out, address=None, cpus_per_cell=1, retries=2, 
     res = SweepResult(0, times={"start": time.time()})
     todo = []
     for cell in cells:
-        rundir = _rd().RunDir(out / cell.name)
+        rundir = rd().RunDir(out / cell.name)
         if cell_state(cell, rundir) == "complete":
             rundir.clear_checkpoints()
-            res.records[cell.name] = dict(_read_json(rundir / MARKER), status="skipped")
+            res.records[cell.name] = dict(read_json(rundir / rd().SWEEP_MARKER), status="skipped")
         else:
             todo.append(cell)
     try:
@@ -393,7 +239,7 @@ def plan_table(cells: list[Cell], out: Path) -> str:
     for c in cells:
         evaluation = f"{c.eval_scenario} x{c.eval_maps}" if c.eval_maps else c.eval_scenario
         overrides = ",".join(f"{k}={v}" for k, v in c.overrides.items()) or "-"
-        state = would[cell_state(c, _rd().RunDir(out / c.name))]
+        state = would[cell_state(c, rd().RunDir(out / c.name))]
         rows.append(
             [
                 c.name,

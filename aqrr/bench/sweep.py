@@ -1,9 +1,7 @@
-"""The sweep benchmark (docs/sweep.md, "Benchmark"): `aqrr sweep`'s runner on 8 cells of 30 seeds x 20
-episodes on a simulated Ray cluster (ray.cluster_utils.Cluster) of one node and of two, one CPU each.
-Prints cells/hour for each, the speed-up, and Ray's overhead share. On this machine Ray must run in a
-loopback-only network namespace:
-
-    unshare -n sh -c 'ip link set lo up; .venv/bin/python -m aqrr.commands.sweep_bench [--json]'
+"""The sweep benchmark: `aqrr sweep`'s runner on 8 like cells on a simulated Ray cluster of 1 and of 2
+one-CPU nodes: cells/hour, the speed-up and Ray's overhead share, each against its target. On this machine
+Ray needs a loopback-only network namespace (`unshare -n`, docs/sweep.md). What each figure means, the
+targets and the current figures: docs/speed.md.
 
 A cell's own time is what its task spends in our code: importing torch and the learner (a worker's first
 cell only), training and evaluating. A node's idle time is the sweep's wall time W less its cells' own
@@ -27,9 +25,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from aqrr.commands.sweep import run_sweep
-from aqrr.commands.sweep_spec import Cell, parse_spec
+from aqrr.bench.targets import target
 from aqrr.errors import ConfigError
+from aqrr.sweep.executor import run_sweep
+from aqrr.sweep.spec import Cell, parse_spec
 
 
 def bench_cells(
@@ -130,10 +129,19 @@ def run_once(cells: list[Cell], nodes: int, root: Path) -> dict:
     }
 
 
+def target_verdicts(median: dict[int, dict], speedup: float) -> list[dict]:
+    """The speed-up and each node count's Ray overhead share against their targets."""
+    checks = [("speedup", 2, speedup)] + [
+        ("ray_overhead_share", n, m["ray_overhead_share"]) for n, m in median.items()
+    ]
+    return [
+        {"target": name, "nodes": n, "bound": target(name).bound, "value": v, "met": target(name).met(v)}
+        for name, n, v in checks
+    ]
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m aqrr.commands.sweep_bench", description=__doc__.split("\n\n")[0]
-    )
+    p = argparse.ArgumentParser(prog="python -m aqrr.bench.sweep", description=__doc__.split("\n\n")[0])
     p.add_argument("--cells", type=int, default=8, help="cells in the sweep (default 8)")
     p.add_argument("--seeds", type=int, default=30, help="seeds a cell (default 30)")
     p.add_argument("--episodes", type=int, default=20, help="episodes a cell (default 20)")
@@ -159,7 +167,7 @@ def main(argv=None) -> int:
         for _ in range(args.repeat):  # interleaved, so that a change of the machine's speed hits both
             for nodes in (1, 2):
                 runs[nodes].append(run_once(cells, nodes, Path(root)))
-    median = {
+    median: dict[int, dict] = {
         n: {k: statistics.median(r[k] for r in rs) for k in rs[0] if k not in ("cell_own_s", "parts_s")}
         for n, rs in runs.items()
     }
@@ -168,8 +176,9 @@ def main(argv=None) -> int:
         "setup": {k: getattr(args, k) for k in ("cells", "seeds", "episodes", "variant", "scenario", "maps")},
         "runs": runs,
         "median": median,
-        "speedup": median[2]["cells_per_hour"] / median[1]["cells_per_hour"],
     }
+    result["speedup"] = median[2]["cells_per_hour"] / median[1]["cells_per_hour"]
+    result["targets"] = target_verdicts(median, result["speedup"])
     print(json.dumps(result, indent=2) if args.json else report(result))
     return 0
 
@@ -194,6 +203,12 @@ def report(result: dict) -> str:
         parts = ", ".join(f"{k} {v:.1f} s" for k, v in runs[0]["parts_s"].items())
         lines.append(f"{n} node(s), first run: {parts}")
     lines.append(f"speed-up with 2 nodes: {result['speedup']:.2f}x")
+    lines.append("targets (docs/speed.md):")
+    for v in result["targets"]:
+        t = target(v["target"])
+        verdict = "met" if v["met"] else "MISSED"
+        nodes = f"{v['nodes']} node{'s' * (v['nodes'] > 1)}"
+        lines.append(f"  {t.name} {t.bound}, {nodes}: {t.show(v['value'])} {verdict}")
     return "\n".join(lines)
 
 

@@ -1,4 +1,5 @@
-"""The study report: from a study folder of runs to tables (Markdown + CSV), figures (PNG) and README.md.
+"""The reproduction report: from a study folder of runs to tables (Markdown + CSV), figures (PNG), the
+greedy-paths recording and README.md.
 
 A study folder holds, for every (scenario, variant) that the train notebook ran:
 
@@ -7,10 +8,10 @@ A study folder holds, for every (scenario, variant) that the train notebook ran:
     <runs>/<scenario>/<variant>.ipynb the executed train notebook (papermill's metadata gives its wall time)
 
 The scenarios and variants are the registries' main-study ones (`aqrr.world.scenarios.study_scenarios`,
-`aqrr.learning.variants.study_variants`). The tables are computed in `aqrr.study.tables` (the greedy
-evaluation by detour in `aqrr.study.difficulty`), the claims checked in `aqrr.study.claims`, the opening
-summary written by `aqrr.study.summary` and the figures drawn in `aqrr.study.figures`; this module loads the
-folder and writes them, with README.md rendered from `aqrr/data/report_readme.md.j2`.
+`aqrr.learning.variants.study_variants`). The tables are computed in `tables` (the greedy
+evaluation by detour in `difficulty`), the claims checked in `claims`, the opening
+summary written by `summary`, the figures drawn in `figures` and the recording in `greedy_recording`;
+this module loads the folder and writes them, with README.md rendered from `aqrr/data/report_readme.md.j2`.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -26,14 +26,15 @@ import pandas as pd
 
 from aqrr.learning import rundir, variants
 from aqrr.learning.rundir import RunDir
-from aqrr.study import claims, difficulty, figures, recording, summary, tables
 from aqrr.study.machine import machine_info
+from aqrr.study.options import Options
 from aqrr.study.paired import ALPHA
-from aqrr.study.tables import Options
+from aqrr.study.reproduction import claims, difficulty, figures, greedy_recording, summary, tables
+from aqrr.study.templating import render_template
 from aqrr.study.trainings import STREAK
 from aqrr.world.scenarios import SCENARIOS, study_scenarios
 
-__all__ = ["Options", "Run", "load_run", "load_study", "render_notebooks", "render_readme", "write_report"]
+__all__ = ["Run", "load_run", "load_study", "render_notebooks", "render_readme", "write_reproduction_report"]
 
 README_TEMPLATE = "data/report_readme.md.j2"
 GREEDY_RECORDING = "recordings/greedy_paths.rrd"
@@ -129,21 +130,6 @@ def render_readme(values: dict) -> str:
     return render_template(README_TEMPLATE, values)
 
 
-def render_template(name: str, values: dict) -> str:
-    """A Markdown template of aqrr/data/ filled from one mapping; a value it lacks is an error."""
-    import jinja2
-
-    env = jinja2.Environment(
-        undefined=jinja2.StrictUndefined,
-        keep_trailing_newline=True,
-        trim_blocks=True,
-        lstrip_blocks=True,
-        autoescape=False,
-    )
-    text = resources.files("aqrr").joinpath(name).read_text()
-    return env.from_string(text).render(values)
-
-
 # --- the whole report --------------------------------------------------------------------------------
 
 
@@ -171,7 +157,7 @@ class _Writer:
         return f"![{name}](figures/{name}.png)"
 
 
-def write_report(
+def write_reproduction_report(
     runs_dir: str | Path,
     out_dir: str | Path,
     opt: Options | None = None,
@@ -209,7 +195,7 @@ def write_report(
     figs = _figures(study, opt, w)
     evaluated = {key: run for key, run in study.items() if run.eval is not None}
     greedy = (
-        recording.write_greedy_paths(
+        greedy_recording.write_greedy_paths(
             out / GREEDY_RECORDING, evaluated, maps_per_scenario=opt.random_maps_shown
         )
         if evaluated

@@ -1,0 +1,1 @@
+"""The benchmarks: `aqrr bench` (the learner), the env's and the sweep's (docs/speed.md)."""

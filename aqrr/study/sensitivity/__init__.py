@@ -1,0 +1,3 @@
+"""The sensitivity study: its questions, the sweeps' cells, the answers and the report
+(reports/sensitivity.md).
+"""
