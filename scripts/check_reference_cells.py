@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from aqrr.evaluation import recording
-from aqrr.learning.rundir import RunDir
+from aqrr.learning.rundir import SWEEP_MARKER, RunDir
 from aqrr.study.reproduction import greedy_recording
 
 
@@ -36,7 +36,7 @@ def _strips(chunks: dict, entity: str) -> list[np.ndarray]:
 def check(runs: Path, rrd: Path) -> list[tuple[str, int, int]]:
     chunks = recording.read_chunks(rrd)
     out = []
-    for cell in sorted(p for p in runs.iterdir() if (p / "sweep.json").is_file()):
+    for cell in sorted(p for p in runs.iterdir() if (p / SWEEP_MARKER).is_file()):
         scenario, variant = cell.name.split("-", 1)
         table, paths = RunDir(cell).read_eval()
         compared = equal = 0

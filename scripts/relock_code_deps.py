@@ -2,9 +2,10 @@
 
 For a change checked to leave every stage's outputs as they are when the stages' runs are not in this
 checkout's DVC cache (`dvc commit` needs them). Each stage's lock entry is rewritten from dvc.yaml: every dep
-present here is hashed anew (a dep that dvc.yaml added gets an entry, one it dropped loses its entry), params
-and outputs keep their lock values. An output that dvc.yaml moved to another stage keeps its hash. A stage
-whose lock entry would have no output hash (never run) is left out of the lock, as DVC leaves it.
+present here is hashed anew (a dep that dvc.yaml added gets an entry, one it dropped loses its entry), as is
+every committed output (`cache: false`, in git); params and cached outputs keep their lock values, and an
+output that dvc.yaml moved to another stage keeps its hash. A stage whose lock entry would have no output
+hash (never run) is left out of the lock, as DVC leaves it.
 
     .venv/bin/python scripts/relock_code_deps.py
 """
@@ -43,7 +44,9 @@ def main() -> None:
             if not isinstance(dep, ParamsDependency) and dep.exists:
                 dep.save()
         for out in stage.outs:
-            if not out.hash_info and out.def_path in outs:
+            if not out.use_cache and out.exists:  # a committed output: the lock says what git holds
+                out.save()
+            elif not out.hash_info and out.def_path in outs:
                 entry = outs[out.def_path]
                 out.hash_info = type(out.hash_info)(entry["hash"], entry[entry["hash"]])
                 out.meta = type(out.meta).from_dict(entry)

@@ -1,7 +1,7 @@
 """`aqrr bench`: throughput of the learner, measured, never asserted in a test.
 
 An agent-update is one env step plus one gradient step on a batch of 128, for one seed. The learner is timed
-through `aqrr.learning.loop.train` itself (fixed scenario, from a fresh start), so the figure includes the
+through `aqrr.learning.training.train` itself (fixed scenario, from a fresh start), so the figure includes the
 env, replay, acting and the masked lockstep; the warm-up steps before `learning_starts` are excluded by timing
 only the steps after every seed has started learning.
 

@@ -230,11 +230,9 @@ def _add_cartpole(sub) -> None:
     p = sub.add_parser(
         "cartpole",
         help="show ddqn solving CartPole-v1 (several minutes)",
-        description="Train the ddqn preset on CartPole-v1 through gymnasium.make_vec with the budget of "
-        "docs/learner.md (gamma 0.99, lr 5e-4, 500 episodes per seed, a buffer of a whole training, ...) "
-        "and judge each seed's final weights by its mean return over 10 greedy episodes. Solved when the "
-        "median over the seeds is at least 475 (gymnasium's threshold). Exit code 0 when solved, 1 when not. "
-        "One torch thread per worker, as the documented results were measured.",
+        description="Train the ddqn preset on CartPole-v1 (gymnasium.make_vec) and judge each seed's final "
+        "weights by 10 greedy episodes: solved when the median over the seeds is at least 475. Exit code 0 "
+        'when solved, 1 when not. The budget, and why: docs/learner.md, "Beyond path planning".',
     )
     p.add_argument("--seeds", type=_positive, default=8, help="training seeds 0 .. N-1 (default 8)")
     p.add_argument(

@@ -86,14 +86,14 @@ def can_isolate() -> bool:
 
 
 def expected_stages(sensitivity: bool = True) -> int:
-    """A train stage per study scenario and variant, and the report; a sweep stage per sensitivity sweep
-    and its report."""
+    """A train stage per study scenario and variant, and the report; a spec and a sweep stage per
+    sensitivity sweep, and its report."""
     from aqrr.learning.variants import study_variants
     from aqrr.study.sensitivity.questions import sweeps
     from aqrr.world.scenarios import study_scenarios
 
     study = len(study_scenarios()) * len(study_variants()) + 1
-    return study + (len(sweeps()) + 1 if sensitivity else 0)
+    return study + (2 * len(sweeps()) + 1 if sensitivity else 0)
 
 
 def check(work: Path, sensitivity: bool = True) -> list[str]:
@@ -130,7 +130,15 @@ def check(work: Path, sensitivity: bool = True) -> list[str]:
     return missing
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    argparse.ArgumentParser(
+        prog="python -m aqrr.commands.smoke",
+        description="Run every pipeline stage at smoke size (params.yaml's `smoke:`) in a copy of the "
+        "repository and check that every output is there. SMOKE_DIR=DIR keeps the copy and its outputs "
+        "in DIR. See docs/study.md.",
+    ).parse_args(argv)
     dest = Path(os.environ["SMOKE_DIR"]).resolve() if os.environ.get("SMOKE_DIR") else None
     keep = dest is not None
     dest = dest or Path(tempfile.mkdtemp(prefix="aqrr-smoke-"))
