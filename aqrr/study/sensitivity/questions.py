@@ -251,7 +251,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m aqrr.study.sensitivity.questions",
         description="Write the SPEC of one sensitivity sweep (for `aqrr sweep`) from the questions declared "
-        "in aqrr/study/sensitivity/questions.py and the sizes in params.yaml's `sensitivity`.",
+        "in aqrr/study/sensitivity/questions.py and the sizes in params.yaml's `sensitivity`. "
+        "See docs/sensitivity.md.",
     )
     ap.add_argument("sweep", help=f"one of: {', '.join(sweeps())}")
     ap.add_argument("--params", default="params.yaml", help="the study's params file (default: params.yaml)")
