@@ -53,12 +53,12 @@ def test_cache_rows_counted_per_stored_transition_and_snapshot_refresh():
             "obstacle": np.zeros(2 * n, bool),
         },
     )
-    assert learner.cache_rows == 3 * 2 * n
+    assert learner.cache_rows.tolist() == [3 * n, 3 * n]  # counted per seed
     active = torch.tensor([True, False])
     learner.learn(active)
-    assert learner.cache_rows == 3 * 2 * n  # no sync yet
+    assert learner.cache_rows.tolist() == [3 * n, 3 * n]  # no sync yet
     learner.learn(active)  # seed 0's second step: a sync, which refreshes its 7 stored rows only
-    assert learner.cache_rows == 3 * 2 * n + n
+    assert learner.cache_rows.tolist() == [3 * n + n, 3 * n]
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))

@@ -30,7 +30,7 @@ from aqrr.bench.sweep import idle_times
 from aqrr.bench.sweep import main as bench_main
 from aqrr.commands.cli import main
 from aqrr.evaluation.greedy import evaluate
-from aqrr.learning import loop
+from aqrr.learning import batch
 from aqrr.learning.loop import StoppedEarly
 from aqrr.learning.rundir import EVAL, EVAL_PATHS, TRAINING_FILES, RunDir
 from aqrr.learning.rundir import SWEEP_MARKER as MARKER
@@ -239,7 +239,7 @@ def test_the_hash_covers_what_decides_the_files_and_nothing_else():
         return parse_spec({"cells": [dict(B, **changes)]})[0]
 
     c = cell()
-    assert c.run_record() == loop.run_record(c.config, list(c.seeds), c.scenario, ENV_ID, "cpu")
+    assert c.run_record() == batch.run_record(c.config, list(c.seeds), c.scenario, ENV_ID, "cpu")
     base = c.config_hash()
     assert cell().config_hash() == base and cell(name="other").config_hash() == base
     for changed in (cell(seeds=[3, 5]), cell(episodes=6), cell(eval={"maps": 4}), cell(set={"gamma": 0.9})):

@@ -129,7 +129,7 @@ def gradient_step_rate(
     five timings of `steps` steps each."""
     learner, batch, active = _fixed_batch_learner(name, E, device, replay_fill)
     times = _timings(lambda: learner.learn(active, batch), warm=3, repeats=steps)
-    return E * steps / sorted(times)[2], learner.cache_rows / (E * (3 + 5 * steps))
+    return E * steps / sorted(times)[2], int(learner.cache_rows.sum()) / (E * (3 + 5 * steps))
 
 
 @contextlib.contextmanager

@@ -166,8 +166,9 @@ def _add_sweep(sub) -> None:
     p = sub.add_parser(
         "sweep",
         help="a SPEC's grid of trainings as Ray tasks, on this machine or a cluster",
-        description="Run every cell of SPEC (a YAML grid of trainings) as a Ray task: `aqrr train` plus "
-        "`aqrr evaluate` into DIR/<name>/. A rerun keeps finished cells, resumes interrupted ones and "
+        description="Run every cell of SPEC (a YAML grid of trainings) as `aqrr train` plus `aqrr evaluate` "
+        "into DIR/<name>/, on Ray: cells that may share a batch train as one population per task (each "
+        "cell's files as if alone). A rerun keeps finished cells, resumes interrupted ones and "
         "retrains changed ones. Exit code 0: all finished, 1: a cell failed, 2: bad input. "
         "See docs/sweep.md.",
     )
@@ -196,6 +197,18 @@ def _add_sweep(sub) -> None:
         "--dry-run",
         action="store_true",
         help="print the cells as expanded, and what a run would do; runs nothing",
+    )
+    p.add_argument(
+        "--max-rows",
+        type=_positive,
+        default=None,
+        help="most (setting, seed) rows one task trains as a population (default: what keeps the running "
+        "populations under a third of this machine's memory); must be at least every cell's seeds",
+    )
+    p.add_argument(
+        "--no-group",
+        action="store_true",
+        help="one task per cell, instead of cells that may share a batch trained as one population",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=_sweep)
@@ -281,7 +294,7 @@ def _evaluate(args) -> None:
     import pandas as pd
 
     from aqrr.evaluation.greedy import EVAL_MAPS, evaluate, run_scenario
-    from aqrr.learning.loop import check_out
+    from aqrr.learning.batch import check_out
     from aqrr.world.scenarios import scenario as get_scenario
 
     trained_on = run_scenario(args.run)  # also checks that RUN is a run directory

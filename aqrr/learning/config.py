@@ -15,17 +15,23 @@ import numpy as np
 
 from aqrr.errors import ConfigError
 
-__all__ = ["Config", "check_device"]
+__all__ = ["Config", "PER_ROW_FIELDS", "STRUCTURAL_FIELDS", "check_device", "check_same_structure"]
 
 REDISTRIBUTION_MODES = ("off", "paper", "consistent", "mixed")
 PRIO_KEYS = ("stored", "reward")
 SELECTION_MODES = ("uniform", "reward_prioritized", "classified")
 
 
+def per_row(default):
+    """A field that may differ between the rows of one batch (aqrr.learning.rows): it changes no tensor's
+    shape and no code path, only values. Every other field is structural: one batch's rows agree in it."""
+    return dataclasses.field(default=default, metadata={"per_row": True})
+
+
 @dataclass(frozen=True)
 class Config:
     # --- the target ---------------------------------------------------------------------------------
-    gamma: float = 0.6
+    gamma: float = per_row(0.6)
     """Discount factor γ (paper Table 1: 'reward attenuation factor' 0.6)."""
     n_step: int = 1
     """Steps n of the n-step return (MS-DDQN). 1 is one-step DDQN. The paper does not give n for MS-DDQN;
@@ -39,13 +45,13 @@ class Config:
     docs/learner.md); or 'consistent', the corrected variant: y = r'_t alone, the discounted return to the
     episode's end, plus γ^{L-t} Q̂(s_L) when the episode was truncated at step L (a Monte-Carlo target); or
     'mixed': β · (the consistent target) + (1 − β) · (the one-step DDQN target), β = `beta`."""
-    beta: float = 0.5
+    beta: float = per_row(0.5)
     """β in [0, 1], the consistent target's weight under redistribution='mixed' (ignored otherwise): 0 is
     one-step DDQN's target, 1 the consistent one. Our switch, for the sensitivity study."""
-    target_sync: int = 100
+    target_sync: int = per_row(100)
     """C: gradient steps between copies of the online net into the target (Table 1: 100). Every copy is also
     a snapshot for the averaged target."""
-    snapshot_every: int | None = None
+    snapshot_every: int | None = per_row(None)
     """Gradient steps between the averaged target's snapshots; None: every target sync (C), as the paper
     does. With K = 1 the one snapshot is the target net, so this is then its sync period. Our switch, for
     the sensitivity study: K snapshots span K · snapshot_every gradient steps."""
@@ -53,51 +59,51 @@ class Config:
     # --- experience selection ----------------------------------------------------------------------
     selection: str = "uniform"
     """'uniform'; 'reward_prioritized' (§3.2.3, AQRR); or 'classified' (ECMS-DDQN's two pools)."""
-    expand_c: float = 1.5
+    expand_c: float = per_row(1.5)
     """Expansion factor c ≥ 1: reward-prioritized selection draws ⌈l·c⌉ candidates (Table 1: 1.5)."""
-    top_h: float = 0.5
+    top_h: float = per_row(0.5)
     """Selection probability h in [0, 1]: the share of the batch taken from the top rewards (Table 1: 0.5)."""
     prio_key: str = "stored"
     """What reward-prioritized selection ranks by: 'stored', the stored reward (r' under redistribution,
     the n-step return with n > 1), as the paper's AQRR stores it; or 'reward', the immediate reward r_t
     always (our switch, for the sensitivity study)."""
-    ecms_share_min: float = 0.1
+    ecms_share_min: float = per_row(0.1)
     """Lower clip of the obstacle pool's share of a batch under 'classified' (our assumption)."""
-    ecms_share_max: float = 0.9
+    ecms_share_max: float = per_row(0.9)
     """Upper clip of the obstacle pool's share of a batch under 'classified' (our assumption)."""
-    ecms_loss_decay: float = 0.99
+    ecms_loss_decay: float = per_row(0.99)
     """Decay of the running (exponential) mean of each pool's TD loss under 'classified' (our assumption)."""
 
     # --- optimisation ------------------------------------------------------------------------------
-    lr: float = 1e-3
+    lr: float = per_row(1e-3)
     """Adam learning rate (Table 1: 0.001)."""
     batch_size: int = 128
     """l: transitions per gradient step (Table 1: 128)."""
     buffer_size: int = 20_000
     """Replay capacity per seed (Table 1: 20,000); FIFO once full."""
-    learning_starts: int = 500
+    learning_starts: int = per_row(500)
     """Stored transitions a seed needs before its first gradient step (Table 1: 'minimum exploration
     number' 500)."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer widths of the ReLU MLP (§3.2: 10-64-64-5)."""
 
     # --- exploration and episodes ------------------------------------------------------------------
-    episodes: int = 100
+    episodes: int = per_row(100)
     """Episodes per training (Table 1: 100)."""
     max_episode_steps: int = 1000
     """Time limit: an episode is truncated (not terminated) after this many steps (Table 1: 1000)."""
-    eps_start: float = 0.99
+    eps_start: float = per_row(0.99)
     """ε of episode 0 (Table 1: 0.99)."""
-    eps_end: float = 0.01
+    eps_end: float = per_row(0.01)
     """Floor of ε (Table 1: 0.01)."""
-    eps_decay_episodes: float = 90
+    eps_decay_episodes: float = per_row(90)
     """ε decays exponentially per episode, ε_e = max(ε_end, ε_start·(ε_end/ε_start)^(e/this)), reaching the
     floor at this episode. The paper gives no schedule (our choice)."""
 
     # --- environment and plumbing ------------------------------------------------------------------
     collision_terminates: bool = True
     """Whether a collision ends the episode (the issue's default; the paper implies it)."""
-    progress_scale: float = 10.0
+    progress_scale: float = per_row(10.0)
     """The shaping coefficient of the progress reward, scale · (d_prev − d_now) / diagonal (paper: 10)."""
     checkpoint_every: int = 10
     """Write a resumable checkpoint each time every seed has finished another this many episodes."""
@@ -263,6 +269,26 @@ class Config:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+PER_ROW_FIELDS = tuple(f.name for f in fields(Config) if f.metadata.get("per_row"))
+"""The fields a population's settings may differ in (see `per_row`)."""
+STRUCTURAL_FIELDS = tuple(f.name for f in fields(Config) if not f.metadata.get("per_row"))
+"""The fields every row of one batch shares."""
+
+
+def check_same_structure(cfgs) -> None:
+    """Refuse configs that cannot share one batch: one line naming the first structural field they differ in
+    and two of its values."""
+    first = cfgs[0]
+    for cfg in cfgs[1:]:
+        for name in STRUCTURAL_FIELDS:
+            a, b = getattr(first, name), getattr(cfg, name)
+            if a != b:
+                raise ConfigError(
+                    f"settings of one batch must agree in {name} (it changes shapes or code paths), got "
+                    f"{a!r} and {b!r}; per-row fields: {', '.join(PER_ROW_FIELDS)}"
+                )
 
 
 _ALLOWED = {

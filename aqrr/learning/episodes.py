@@ -28,7 +28,8 @@ class EpisodeBook:
     """Each seed's running episode (return, steps, path, loss, Q), the finished episodes' rows, and the
     traced trajectories. All state is [E] numpy arrays and plain values, so a checkpoint holds it as data."""
 
-    def __init__(self, E: int, trace_seeds=(), trace_episodes=()):
+    def __init__(self, E: int, traced: dict[int, set[int]] | None = None):
+        """`traced`: batch row -> the episodes of it whose trajectories are kept."""
         self.episode = np.zeros(E, np.int64)  # finished episodes
         self.ep_return = np.zeros(E)
         self.ep_steps = np.zeros(E, np.int64)
@@ -38,16 +39,17 @@ class EpisodeBook:
         self.ep_q = np.zeros(E)
         self.ep_start_step = np.zeros(E, np.int64)
         self.was_done = np.zeros(E, bool)  # the previous step ended an episode: this step is a reset step
+        self.finished_at = np.zeros(E, np.int64)  # the lockstep step after a seed's last episode ended
         self.global_step = 0
         self.elapsed = 0.0
         self.checkpoint_level = 0
         self.rows: list[dict] = []
         self.traces: list[dict] = []
         self.open_traces: dict[int, dict] = {}  # batch index -> the trace being recorded
-        self.trace_seeds, self.trace_episodes = set(trace_seeds), set(trace_episodes)
+        self.traced = dict(traced or {})
 
     _SAVED = ("episode", "ep_return", "ep_steps", "ep_path", "ep_loss", "ep_loss_n", "ep_q", "ep_start_step")
-    _SAVED += ("was_done", "global_step", "elapsed", "checkpoint_level", "rows", "traces")
+    _SAVED += ("was_done", "finished_at", "global_step", "elapsed", "checkpoint_level", "rows", "traces")
 
     def state_dict(self) -> dict:
         # JSON has string keys only, and so do these checkpoints: open traces go as a list.
@@ -66,8 +68,8 @@ class EpisodeBook:
     def add_move(self, env, live, prev_pos, new_pos, seeds) -> None:
         """Path length, and the positions of the traced (seed, episode) pairs under way."""
         self.ep_path[live] += np.linalg.norm(new_pos[live] - prev_pos[live], axis=1)
-        for e in self.trace_seeds:
-            if live[e] and int(self.episode[e]) in self.trace_episodes:
+        for e, episodes in self.traced.items():
+            if live[e] and int(self.episode[e]) in episodes:
                 tr = self.open_traces.setdefault(e, self._new_trace(env, e, seeds[e], prev_pos[e]))
                 tr["positions"].append([float(v) for v in new_pos[e]])
 
@@ -98,6 +100,7 @@ class EpisodeBook:
             "start": [float(v) for v in env.starts[e]],
             "goal": [float(v) for v in env.goals[e]],
             "positions": [[float(v) for v in start_pos]],
+            "row": e,
         }
 
     def _row(
@@ -107,6 +110,7 @@ class EpisodeBook:
         collision = bool(np.asarray(info["collision"])[e]) if "collision" in info else False
         n = self.ep_loss_n[e]
         return {
+            "row": int(e),
             "seed": seed,
             "episode": int(self.episode[e]),
             "return": float(self.ep_return[e]),
@@ -122,9 +126,5 @@ class EpisodeBook:
         }
 
     def episodes(self) -> pd.DataFrame:
-        episodes = pd.DataFrame(self.rows, columns=list(EPISODE_COLUMNS)).sort_values(["seed", "episode"])
-        return episodes.reset_index(drop=True)
-
-    def sorted_traces(self, seeds) -> list[dict]:
-        """In seed order (then episode), not in the order the episodes ended, which depends on the batch."""
-        return sorted(self.traces, key=lambda t: (seeds.index(t["seed"]), t["episode"]))
+        """The finished episodes, with each one's batch row ("row") before the columns of episodes.parquet."""
+        return pd.DataFrame(self.rows, columns=["row", *EPISODE_COLUMNS])

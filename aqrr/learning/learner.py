@@ -26,6 +26,7 @@ from aqrr.learning.nets import (
     with_ones,
 )
 from aqrr.learning.replay import Replay, with_states
+from aqrr.learning.rows import Rows
 from aqrr.learning.streams import SeedStreams
 
 # Networks evaluated per chunk on a CPU. Timing learn() at E = 100 without the target cache, chunks of 16-33
@@ -39,10 +40,13 @@ class TrainingDiverged(RuntimeError):
 
 
 class Learner:
-    """Networks, averaged-target snapshots, optimiser and replay of E seeds."""
+    """Networks, averaged-target snapshots, optimiser and replay of E seeds. `cfg` is one Config for all
+    of them, or the Rows of a population (aqrr.learning.rows), one config per seed (row)."""
 
-    def __init__(self, cfg: Config, seeds, obs_dim: int, n_actions: int, device="cpu"):
-        self.cfg, self.device = cfg, torch.device(device)
+    def __init__(self, cfg: Config | Rows, seeds, obs_dim: int, n_actions: int, device="cpu"):
+        self.rows = cfg if isinstance(cfg, Rows) else Rows([cfg] * len(seeds))
+        self.cfg, self.device = self.rows.base, torch.device(device)
+        cfg = self.cfg
         self.seeds = [int(s) for s in seeds]
         E, K = len(seeds), cfg.avg_k
         self.sizes = (obs_dim, *cfg.hidden, n_actions)
@@ -51,11 +55,12 @@ class Learner:
         self.snap_flat = self.flat[:, None].repeat(1, K, 1)
         self.snap_count = torch.ones(E, dtype=torch.long, device=device)
         self.grad_steps = torch.zeros(E, dtype=torch.long, device=device)
-        self.opt = StackedAdam([self.flat], cfg.lr)
-        self.replay = Replay(cfg, E, obs_dim, device, (K, n_actions) if cfg.target_cache else None)
-        # Net-rows evaluated to keep the target cache (one row through one snapshot counts 1): for the bench's
-        # FLOP count, since the cache's cost depends on how full replay is.
-        self.cache_rows = 0
+        self.opt = StackedAdam([self.flat], self.rows.lr)
+        self.snapshot_period = torch.as_tensor(self.rows.snapshot_period, device=device)
+        self.replay = Replay(self.rows, E, obs_dim, device, (K, n_actions) if cfg.target_cache else None)
+        # Net-rows evaluated per seed to keep the target cache (one row through one snapshot counts 1): for
+        # the bench's FLOP count, since the cache's cost depends on how full replay is.
+        self.cache_rows = np.zeros(E, np.int64)
         self.streams = SeedStreams(seeds, self.device)
         self.n_actions = n_actions
         # Seeds per chunk of an update: on a CPU a chunk's activations (the online net and, without the
@@ -189,7 +194,7 @@ class Learner:
             raise TrainingDiverged(f"loss is NaN or inf for seed(s) {[self.seeds[e] for e in bad]}")
         self.opt.step([grads], active)  # the chunks' gradients, unstacked
         self.grad_steps += active.long()
-        self._sync(active & (self.grad_steps % self.cfg.snapshot_period == 0))
+        self._sync(active & (self.grad_steps % self.snapshot_period == 0))
         self.replay.observe_td(pool_mask, td2, rows)
         loss = torch.zeros(E, device=self.device)
         loss[active] = per_seed
@@ -231,4 +236,4 @@ class Learner:
         self.opt.load_state_dict(state["opt"])
         self.replay.load_state_dict(state["replay"])
         self.streams.load_state_dict(state["streams"])
-        self.cache_rows = state["cache_rows"]
+        self.cache_rows = np.asarray(state["cache_rows"], np.int64).copy()

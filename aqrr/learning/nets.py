@@ -195,8 +195,11 @@ class StackedAdam:
     the kernel itself.
     """
 
-    def __init__(self, params: list[torch.Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
-        self.params, self.lr, self.betas, self.eps = params, lr, betas, eps
+    def __init__(self, params: list[torch.Tensor], lr, betas=(0.9, 0.999), eps: float = 1e-8):
+        """`lr`: one learning rate, or one per seed [E] (a population's rows)."""
+        self.params, self.betas, self.eps = params, betas, eps
+        lrs = [float(v) for v in torch.as_tensor(lr, dtype=torch.float64).flatten().tolist()]
+        self.lr = lrs * params[0].shape[0] if len(lrs) == 1 else lrs
         self.exp_avg = [torch.zeros_like(p) for p in params]
         self.exp_avg_sq = [torch.zeros_like(p) for p in params]
         # One step count per seed (float32, as torch keeps them), shared by that seed's slices.
@@ -215,30 +218,38 @@ class StackedAdam:
         if not on:
             return
         self.steps += active.to(self.steps.dtype)
-        ps, ms, vs, gs = [], [], [], []
-        for p_rows, m_rows, v_rows, g in zip(*self._views, grads, strict=True):
+        # The kernel takes one learning rate: one call per distinct rate among the active seeds.
+        by_lr: dict[float, list[int]] = {}
+        for i, e in enumerate(on):
+            by_lr.setdefault(self.lr[e], []).append(i)
+        g_rows_of = []
+        for g in grads:
             g_rows = g.unbind(0) if torch.is_tensor(g) else [r for part in g for r in part.unbind(0)]
-            full = len(g_rows) == len(p_rows)
-            ps += [p_rows[e] for e in on]
-            ms += [m_rows[e] for e in on]
-            vs += [v_rows[e] for e in on]
-            gs += [g_rows[e] for e in on] if full else list(g_rows)
-        steps = [self._step_views[e] for e in on] * len(self.params)
-        torch._fused_adam_(
-            ps,
-            gs,
-            ms,
-            vs,
-            [],
-            steps,
-            amsgrad=False,
-            lr=self.lr,
-            beta1=self.betas[0],
-            beta2=self.betas[1],
-            weight_decay=0.0,
-            eps=self.eps,
-            maximize=False,
-        )
+            g_rows_of.append(g_rows if len(g_rows) != len(self.lr) else [g_rows[e] for e in on])
+        for lr, picked in by_lr.items():
+            seeds = [on[i] for i in picked]
+            ps, ms, vs, gs = [], [], [], []
+            for p_rows, m_rows, v_rows, g_rows in zip(*self._views, g_rows_of, strict=True):
+                ps += [p_rows[e] for e in seeds]
+                ms += [m_rows[e] for e in seeds]
+                vs += [v_rows[e] for e in seeds]
+                gs += [g_rows[i] for i in picked]
+            steps = [self._step_views[e] for e in seeds] * len(self.params)
+            torch._fused_adam_(
+                ps,
+                gs,
+                ms,
+                vs,
+                [],
+                steps,
+                amsgrad=False,
+                lr=lr,
+                beta1=self.betas[0],
+                beta2=self.betas[1],
+                weight_decay=0.0,
+                eps=self.eps,
+                maximize=False,
+            )
 
     def state_dict(self) -> dict:
         return {"exp_avg": self.exp_avg, "exp_avg_sq": self.exp_avg_sq, "steps": self.steps}

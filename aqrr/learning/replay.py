@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from aqrr.learning.nets import with_ones
+from aqrr.learning.rows import Rows
 
 # Fields of a batch that are views into its "states" (s and s' side by side, ones-extended).
 STATE_VIEWS = ("obs", "next_obs")
@@ -102,9 +103,9 @@ class Ring:
         return e, slot
 
     @torch.no_grad()
-    def cache_new(self, e: np.ndarray, slot: np.ndarray, snapshot_q) -> int:
+    def cache_new(self, e: np.ndarray, slot: np.ndarray, snapshot_q) -> np.ndarray:
         """Fill the target cache of the (seed, slot) pairs just written (seed-major), by `snapshot_q` (see
-        Replay.add). Returns the net-rows computed."""
+        Replay.add). Returns the net-rows computed per seed [E]."""
         seeds, start, counts = np.unique(e, return_index=True, return_counts=True)
         # [seeds, most written by one seed]; a seed with fewer repeats its last slot (same value, same place).
         pos = start[:, None] + np.minimum(np.arange(counts.max())[None, :], counts[:, None] - 1)
@@ -114,7 +115,7 @@ class Ring:
         x = self.data["next_obs"][seeds_t[:, None], slots_t]
         rows = None if len(seeds) == len(self.ptr) else seeds_t  # all seeds: no copy of their snapshots
         self.data["next_q"][seeds_t[:, None], slots_t] = snapshot_q(x, rows).transpose(1, 2)
-        return self.data["next_q"].shape[2] * len(e)
+        return self.data["next_q"].shape[2] * np.bincount(e, minlength=len(self.ptr))
 
     def uniform(self, u: torch.Tensor, rows=None) -> torch.Tensor:
         """[E', n] slots drawn uniformly with replacement from the stored transitions of each seed in `rows`
@@ -253,8 +254,11 @@ class Replay:
     """The learner's view of replay: store released transitions, and sample a batch by the config's rule."""
 
     def __init__(self, cfg, n_envs: int, obs_dim: int, device="cpu", next_q_shape=None):
-        """`next_q_shape` (K, A): the pools keep the learner's target cache (see Ring)."""
-        self.cfg = cfg
+        """`cfg`: a Config, or the Rows (aqrr.learning.rows) of a population whose rows may differ in the
+        selection's per-row fields. `next_q_shape` (K, A): the pools keep the learner's target cache (see
+        Ring)."""
+        self.rows = cfg if isinstance(cfg, Rows) else Rows([cfg] * n_envs)
+        cfg = self.cfg = self.rows.base
         self.classified = cfg.selection == "classified"
         extras = extra_fields(cfg)
         if self.classified:
@@ -263,6 +267,10 @@ class Replay:
             half = max(cfg.buffer_size // 2, cfg.batch_size)
             self.pools = [Ring(n_envs, half, obs_dim, device, next_q_shape, extras) for _ in range(2)]
             self.pool_loss = torch.ones(2, n_envs, dtype=torch.float64, device=device)
+            self.ecms = {
+                name: torch.as_tensor(getattr(self.rows, name), dtype=torch.float64, device=device)
+                for name in ("ecms_share_min", "ecms_share_max", "ecms_loss_decay")
+            }
         else:
             self.pools = [Ring(n_envs, cfg.buffer_size, obs_dim, device, next_q_shape, extras)]
 
@@ -270,11 +278,11 @@ class Replay:
     def size(self) -> np.ndarray:
         return sum(p.size for p in self.pools)
 
-    def add(self, e_idx: np.ndarray, batch: dict[str, np.ndarray], snapshot_q=None) -> int:
+    def add(self, e_idx: np.ndarray, batch: dict[str, np.ndarray], snapshot_q=None) -> np.ndarray:
         """Store transitions (seed-major e_idx). With the target cache, `snapshot_q(next_obs, rows)` gives
         the Q-values [E', K, n, A] of next_obs [E', n, D] under the K snapshots of the seeds in `rows` (None:
-        all), which fill the new rows' cache. Returns the net-rows computed for it (one row through one
-        snapshot counts 1)."""
+        all), which fill the new rows' cache. Returns the net-rows computed for it per seed [E] (one row
+        through one snapshot counts 1)."""
         if not self.classified:
             written = [(self.pools[0], *self.pools[0].add(e_idx, batch))]
         else:
@@ -282,7 +290,7 @@ class Replay:
             for pool, want in zip(self.pools, (True, False), strict=True):
                 sel = batch["obstacle"] == want
                 written.append((pool, *pool.add(e_idx[sel], {k: v[sel] for k, v in batch.items()})))
-        rows = 0
+        rows = np.zeros(len(self.pools[0].ptr), np.int64)
         if snapshot_q is not None:
             for ring, e, slot in written:
                 if len(e):
@@ -290,15 +298,16 @@ class Replay:
         return rows
 
     @torch.no_grad()
-    def refresh_cache(self, e: torch.Tensor, k: torch.Tensor, q_of, block: int = 2048) -> int:
+    def refresh_cache(self, e: torch.Tensor, k: torch.Tensor, q_of, block: int = 2048) -> np.ndarray:
         """Snapshot k[i] of seed e[i] is new: `q_of(x1)` [E', n, A] gives its Q-values for the ones-extended
         next states x1 [E', n, D + 1] of those seeds; refresh the cache over everything they have stored.
-        Returns the net-rows computed."""
-        rows = 0
+        Returns the net-rows computed per seed [E]."""
+        rows = np.zeros(len(self.pools[0].ptr), np.int64)
+        e_np = e.cpu().numpy()
         for ring in self.pools:
-            size = ring.size[e.cpu().numpy()]
+            size = ring.size[e_np]
             n = int(size.max())
-            rows += int(size.sum())
+            rows[e_np] += size
             for lo in range(0, n, block):
                 slots = torch.arange(lo, min(lo + block, n), device=ring.record.device)
                 x1 = ring.states[e[:, None], slots, 1]  # s', ones-extended as stored
@@ -309,7 +318,7 @@ class Replay:
         """ECMS rule (our reading of 'updated through the training loss'): the obstacle pool's share of a
         batch is its running TD loss's share of both pools', clipped to [ecms_share_min, ecms_share_max]."""
         share = self.pool_loss[0] / (self.pool_loss[0] + self.pool_loss[1]).clamp_min(1e-12)
-        return share.clamp(self.cfg.ecms_share_min, self.cfg.ecms_share_max)
+        return share.clamp(self.ecms["ecms_share_min"], self.ecms["ecms_share_max"])
 
     def sample(self, streams, rows=None, drawing=None) -> dict[str, torch.Tensor]:
         """A batch [E', B, ...] for the seeds in `rows` (None = all), by the config's selection rule, from
@@ -323,14 +332,7 @@ class Replay:
         if cfg.selection == "uniform":
             return self.pools[0].gather(self.pools[0].uniform(draw(B), rows), rows)
         if cfg.selection == "reward_prioritized":
-            ring = self.pools[0]
-            m = math.ceil(B * cfg.expand_c)
-            cand = ring.uniform(draw(m), rows)
-            key = ring.data["immediate" if "immediate" in ring.data else "reward"]  # Config.prio_key
-            stored = key if rows is None else key[rows]
-            keys = draw(prioritized_keys(m, B, cfg.top_h))
-            pick = reward_prioritized(stored.gather(1, cand), B, cfg.top_h, keys)
-            return ring.gather(cand.gather(1, pick), rows)
+            return self._prioritized(streams, rows, drawing)
         # classified: the first n_obs rows of each seed's batch come from the obstacle pool.
         device = self.pool_loss.device
         pick_rows = slice(None) if rows is None else rows
@@ -348,14 +350,42 @@ class Replay:
         out["from_obstacle_pool"] = from_obs
         return _state_views(out)
 
+    def _prioritized(self, streams, rows, drawing) -> dict[str, torch.Tensor]:
+        """Reward-prioritized selection (§3.2.3). Rows that differ in c or h differ in how many candidates
+        and uniforms they draw: each group of equal (c, h) draws and picks as a batch of its own, and one
+        gather then reads every row's batch."""
+        ring, B = self.pools[0], self.cfg.batch_size
+        key = ring.data["immediate" if "immediate" in ring.data else "reward"]  # Config.prio_key
+        if self.rows.uniform("expand_c", "top_h"):
+            return ring.gather(self._prioritized_slots(ring, key, self.cfg, streams, rows, drawing), rows)
+        idx = np.arange(len(self.rows)) if rows is None else rows.cpu().numpy()
+        slots = torch.empty(len(idx), B, dtype=torch.long, device=ring.record.device)
+        for cfg, pos in self.rows.grouped(("expand_c", "top_h"), idx):
+            part = torch.from_numpy(idx[pos]).to(ring.record.device)
+            slots[torch.from_numpy(pos).to(slots.device)] = self._prioritized_slots(
+                ring, key, cfg, streams, part, drawing
+            )
+        return ring.gather(slots, rows)
+
+    @staticmethod
+    def _prioritized_slots(ring: Ring, key, cfg, streams, rows, drawing) -> torch.Tensor:
+        """The slots [E', B] that reward-prioritized selection with `cfg`'s c and h picks for `rows`."""
+        B = cfg.batch_size
+        m = math.ceil(B * cfg.expand_c)
+        cand = ring.uniform(streams.uniform(m, rows, drawing), rows)
+        stored = key if rows is None else key[rows]
+        keys = streams.uniform(prioritized_keys(m, B, cfg.top_h), rows, drawing)
+        pick = reward_prioritized(stored.gather(1, cand), B, cfg.top_h, keys)
+        return cand.gather(1, pick)
+
     @torch.no_grad()
     def observe_td(self, from_obstacle_pool: torch.Tensor | None, td2: torch.Tensor, rows=None) -> None:
         """Feed the squared TD errors [E', B] of the seeds in `rows` (None = all), with the batch's
         "from_obstacle_pool" [E', B], back into the pools' running losses (classified only)."""
         if not self.classified:
             return
-        decay = self.cfg.ecms_loss_decay
         pick_rows = slice(None) if rows is None else rows
+        decay = self.ecms["ecms_loss_decay"][pick_rows]
         for i, mask in enumerate((from_obstacle_pool, ~from_obstacle_pool)):
             count = mask.sum(1)
             mean = (td2 * mask).sum(1).double() / count.clamp_min(1)

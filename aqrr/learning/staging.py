@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from aqrr.learning.rows import power
 from aqrr.world.geometry import kernel
 
 
@@ -33,7 +34,8 @@ def _reward_to_go(rewards, gamma, out):
 
 
 def stored_returns(rewards, lengths, terminated_at_end, e_idx, t_idx, n_step, gamma):
-    """n-step returns of transitions (e_idx[i], t_idx[i]) of the episodes staged in `rewards` [E, T].
+    """n-step returns of transitions (e_idx[i], t_idx[i]) of the episodes staged in `rewards` [E, T], with
+    each seed's discount `gamma` [E] (or one number for all).
 
     The sum stops at the episode's last staged step (lengths[e] steps are staged): a transition whose window
     reaches the end of an episode gets a shorter return m < n. Returns (R, m, ends_in_termination), with
@@ -44,7 +46,8 @@ def stored_returns(rewards, lengths, terminated_at_end, e_idx, t_idx, n_step, ga
     idx = t_idx[:, None] + k[None, :]
     inside = idx < lengths[e_idx][:, None]
     r = rewards[e_idx[:, None], np.minimum(idx, rewards.shape[1] - 1)]
-    R = np.where(inside, r * gamma ** k[None, :], 0.0).sum(axis=1)
+    g = np.broadcast_to(np.asarray(gamma, np.float64), lengths.shape)[e_idx]
+    R = np.where(inside, r * power(g[:, None], k[None, :]), 0.0).sum(axis=1)
     m = inside.sum(axis=1)
     reaches_end = t_idx + m == lengths[e_idx]
     return R, m, reaches_end & terminated_at_end[e_idx]
@@ -58,6 +61,7 @@ class EpisodeStager:
     `immediate=True` releases each transition's immediate reward r_t too ("immediate"), for selection
     that ranks by it (Config.prio_key = 'reward'). Under 'mixed' redistribution (weight `beta`) each
     transition also carries a second bootstrap, "next_obs2" (s_L) and "discount2" (see `release`).
+    `gamma` and `beta` are one number, or one per seed [E] (a population's rows, aqrr.learning.rows).
     """
 
     def __init__(
@@ -66,14 +70,15 @@ class EpisodeStager:
         max_steps: int,
         obs_dim: int,
         n_step: int,
-        gamma: float,
+        gamma,
         redistribution: str,
         immediate: bool = False,
-        beta: float = 0.0,
+        beta=0.0,
     ):
-        self.n_step, self.gamma, self.redistribution = n_step, gamma, redistribution
-        self.immediate, self.beta = immediate, beta
         E, T = n_envs, max_steps
+        self.n_step, self.redistribution, self.immediate = n_step, redistribution, immediate
+        self.gamma = np.broadcast_to(np.asarray(gamma, np.float64), (E,)).copy()
+        self.beta = np.broadcast_to(np.asarray(beta, np.float64), (E,)).copy()
         self.obs = np.zeros((E, T, obs_dim), np.float32)
         self.next_obs = np.zeros((E, T, obs_dim), np.float32)
         self.action = np.zeros((E, T), np.int64)
@@ -109,7 +114,7 @@ class EpisodeStager:
         if whole_episodes:
             for e in np.flatnonzero(ended):
                 L = self.length[e]
-                self.reward[e, :L] = reward_to_go(self.reward[e, :L], self.gamma)
+                self.reward[e, :L] = reward_to_go(self.reward[e, :L], self.gamma[e])
         if self.redistribution == "consistent":
             # y = r'_t, bootstrapping only from the last observation of a truncated episode, γ^(L-t) away.
             R, m = self.reward[e_idx, t_idx], self.length[e_idx] - t_idx
@@ -126,7 +131,7 @@ class EpisodeStager:
             "action": self.action[e_idx, t_idx],
             "reward": R.astype(np.float32),
             "next_obs": self.next_obs[e_idx, last],
-            "discount": np.where(no_boot, 0.0, self.gamma**m).astype(np.float32),
+            "discount": np.where(no_boot, 0.0, power(self.gamma[e_idx], m)).astype(np.float32),
             "obstacle": self.obstacle[e_idx, t_idx],
         }
         if self.immediate:
@@ -138,7 +143,7 @@ class EpisodeStager:
         """y = β (r'_t + γ^(L-t) [truncated] Q̂(s_L)) + (1 - β)(r_t + γ [t < L-1 or truncated] Q̂(s_{t+1})):
         stored as R = β r'_t + (1 - β) r_t with two bootstraps, s_{t+1} ("next_obs", "discount") and s_L
         ("next_obs2", "discount2"). β = 0 is the one-step DDQN target, β = 1 the consistent one."""
-        beta, gamma = self.beta, self.gamma
+        beta, gamma = self.beta[e_idx], self.gamma[e_idx]
         L = self.length[e_idx]
         truncated = ~(self.terminated & ended)[e_idx]
         terminal_step = (t_idx == L - 1) & ~truncated
@@ -149,7 +154,7 @@ class EpisodeStager:
             "next_obs": self.next_obs[e_idx, t_idx],
             "discount": np.where(terminal_step, 0.0, (1.0 - beta) * gamma).astype(np.float32),
             "next_obs2": self.next_obs[e_idx, L - 1],
-            "discount2": np.where(truncated, beta * gamma ** (L - t_idx), 0.0).astype(np.float32),
+            "discount2": np.where(truncated, beta * power(gamma, L - t_idx), 0.0).astype(np.float32),
             "obstacle": self.obstacle[e_idx, t_idx],
         }
         if self.immediate:
@@ -162,8 +167,10 @@ class EpisodeStager:
         self.length[ended] = 0
         self.terminated[ended] = False
 
-    def state_dict(self) -> dict:
-        return {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
+    def state_dict(self) -> dict:  # the running episodes; gamma and beta come from the config
+        return {
+            k: v for k, v in vars(self).items() if isinstance(v, np.ndarray) and k not in ("gamma", "beta")
+        }
 
     def load_state_dict(self, state: dict) -> None:
         for k, v in state.items():

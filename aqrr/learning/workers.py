@@ -1,17 +1,16 @@
-"""Training on several worker processes: the seeds split into contiguous groups, one batch per process.
+"""Training on several worker processes: the rows split into contiguous groups, one batch per process.
 
 Python's own overhead (dispatching small tensor ops, the loop) is a large part of a lockstep step and holds
 the GIL, so threads cannot use the second core; processes can. Each worker trains its group as one batch,
-writes a run directory of its own under out/shards/<k>/ (its checkpoint included), and sends its result
-back; the parent merges them in seed order. Every seed's training is independent of its batch-mates, so
-the merged result equals one process's, bit for bit.
+checkpoints it under <state>/shards/<k>/, and sends its rows' result back; the parent merges them in row
+order and writes each setting's run directory. Every row's training is independent of its batch-mates, so
+the result equals one process's, bit for bit.
 
 A worker ends when its parent does, however the parent ends (killed, too): `_exit_with_parent`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import pickle
 import shutil
@@ -25,18 +24,9 @@ import torch
 from tqdm import tqdm
 
 from aqrr.errors import ConfigError
+from aqrr.learning.batch import RowsResult, Training, TrainResult, refuse_other_run, settle
 from aqrr.learning.learner import TrainingDiverged
-from aqrr.learning.loop import (
-    StoppedEarly,
-    Training,
-    TrainResult,
-    env_dims,
-    make_env,
-    refuse_other_run,
-    summarise,
-    train_batch,
-    write_outputs,
-)
+from aqrr.learning.loop import StoppedEarly, make_env, train_batch
 from aqrr.learning.rundir import CONFIG, RunDir
 
 # A worker's exit code when it found itself importing a script that calls train() at its top level.
@@ -124,13 +114,17 @@ def _context():
     return mp.get_context("spawn")
 
 
-def _start_run_record(rundir: RunDir, run: dict, resume: bool) -> None:
-    """config.json of the merged run, checked against the saved one on --resume before it is rewritten."""
-    if resume and rundir.exists(CONFIG):
-        refuse_other_run(rundir.read_config(), run, rundir.path)
-    elif not resume:
-        rundir.clear_checkpoints()
-    rundir.write_config(run)
+def _start_run_records(job: Training) -> None:
+    """Each setting's config.json, the checkpoint's run checked against the saved one on --resume first."""
+    rundir = job.rundir
+    if rundir is not None:
+        if job.resume and len(job.settings) == 1 and rundir.exists(CONFIG):
+            refuse_other_run(rundir.read_config(), job.run_record(), rundir.path)
+        elif not job.resume:
+            rundir.clear_checkpoints()
+    for i, setting in enumerate(job.settings):
+        if setting.out is not None:
+            RunDir(setting.out).write_config(job.setting_record(i))
 
 
 def _collect(queue, procs, workers: int, bar) -> tuple[dict, list]:
@@ -171,33 +165,30 @@ def _collect(queue, procs, workers: int, bar) -> tuple[dict, list]:
     return results, errors
 
 
-def train_sharded(job: Training, workers: int, progress: bool) -> TrainResult:
-    """`job` trained with its seeds split over `workers` processes."""
+def train_sharded(job: Training, workers: int, progress: bool) -> list[TrainResult]:
+    """`job` trained with its rows split over `workers` processes, in contiguous groups."""
     import multiprocessing.util
 
-    cfg, seeds, rundir = job.cfg, job.seeds, job.rundir
-    probe = make_env(job.env_id, 1, job.scenario, cfg)  # bad input fails here, before any worker
-    obs_dim, n_actions = env_dims(probe)
-    groups = [g.tolist() for g in np.array_split(np.array(seeds), workers)]
+    E = len(job.seeds)
+    make_env(job.env_id, 1, job.scenario, job.cfg)  # bad input fails here, before any worker
+    bounds = np.cumsum([0] + [len(g) for g in np.array_split(np.arange(E), workers)])
     threads = max(1, torch.get_num_threads() // workers)
     t0 = time.perf_counter()
-    if rundir is not None:
-        _start_run_record(rundir, job.run_record(), job.resume)
+    _start_run_records(job)
     ctx = _context()
     queue = ctx.Queue()
     parent_tmp = multiprocessing.util.get_temp_dir()
     procs = []
-    for k, group in enumerate(groups):
+    for k in range(workers):
         # A worker keeps its checkpoint: until every worker has finished, a --resume needs all of them.
-        shard = dataclasses.replace(
-            job, seeds=group, out=None if rundir is None else rundir.shard(k).path, keep_checkpoint=True
-        )
+        state = None if job.rundir is None else job.rundir.shard(k).path
+        shard = job.take_rows(int(bounds[k]), int(bounds[k + 1]), state)
         procs.append(
             ctx.Process(target=_shard_main, args=(k, queue, threads, shard, parent_tmp), daemon=True)
         )
         procs[-1].start()
     bar = tqdm(
-        total=len(seeds) * cfg.episodes,
+        total=sum(s.cfg.episodes * len(s.seeds) for s in job.settings),
         disable=not progress,
         desc=f"train {job.label} ({workers} workers)",
         unit="ep",
@@ -209,24 +200,29 @@ def train_sharded(job: Training, workers: int, progress: bool) -> TrainResult:
         if isinstance(exc, (ConfigError, TrainingDiverged, StoppedEarly)):
             raise exc
         raise RuntimeError(f"a training worker failed:\n{tb}")
-    parts = [results[k] for k in range(workers)]
-    episodes = pd.concat([r.episodes for r in parts]).sort_values(["seed", "episode"]).reset_index(drop=True)
-    weights = [torch.cat(ws) for ws in zip(*(r.weights for r in parts), strict=True)]
-    traces = [t for r in parts for t in r.traces]
+    merged = merge_rows([results[k] for k in range(workers)], bounds)
     elapsed = time.perf_counter() - t0
-    if job.resume:  # as with one worker, the wall time includes the interrupted part
-        elapsed = max(elapsed, max(r.metrics["wall_time_s"] for r in parts))
-    metrics = summarise(
-        episodes,
-        elapsed,
-        max(r.metrics["lockstep_steps"] for r in parts),
-        sum(r.metrics["gradient_steps"] for r in parts),
-        len(seeds),
-        sum(r.metrics["target_cache_rows"] for r in parts),
+    # As with one worker, a resumed run's wall time includes the interrupted part.
+    merged.elapsed = max(elapsed, merged.elapsed) if job.resume else elapsed
+    return settle(job, merged)
+
+
+def merge_rows(parts: list[RowsResult], bounds) -> RowsResult:
+    """The workers' results as one batch's: part k holds rows bounds[k]..bounds[k+1]-1."""
+    episodes = []
+    for part, lo in zip(parts, bounds, strict=False):
+        episodes.append(part.episodes.assign(row=part.episodes["row"] + int(lo)))
+    traces = [
+        {**t, "row": t["row"] + int(lo)} for part, lo in zip(parts, bounds, strict=False) for t in part.traces
+    ]
+    return RowsResult(
+        episodes=pd.concat(episodes, ignore_index=True),
+        flat=torch.cat([p.flat for p in parts]),
+        traces=traces,
+        lockstep=np.concatenate([p.lockstep for p in parts]),
+        grad_steps=np.concatenate([p.grad_steps for p in parts]),
+        cache_rows=np.concatenate([p.cache_rows for p in parts]),
+        elapsed=max(p.elapsed for p in parts),
+        finished=all(p.finished for p in parts),
+        dims=parts[0].dims,
     )
-    if rundir is not None:
-        write_outputs(rundir, episodes, weights, traces, metrics, seeds, cfg, obs_dim, n_actions)
-        finished = len(episodes) == len(seeds) * cfg.episodes  # not cut short by max_steps
-        if finished and not job.keep_checkpoint:
-            rundir.clear_checkpoints()
-    return TrainResult(None if rundir is None else rundir.path, episodes, metrics, weights, traces)

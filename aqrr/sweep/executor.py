@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from aqrr.errors import ConfigError
-from aqrr.sweep.cell import cell_state, cell_task, rd, read_json
+from aqrr.sweep.cell import cell_state, first_line, group_task, rd, read_json, write_failure
+from aqrr.sweep.groups import default_max_rows, group_cells
 from aqrr.sweep.spec import Cell, load_spec
 
 # --- Ray -------------------------------------------------------------------------------------------------
@@ -38,7 +39,7 @@ def ray_session(address: str | None):
         try:
             ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
         except Exception as err:  # Ray's reasons are several lines long
-            raise ConfigError(f"cannot connect to the Ray cluster at {address}: {_first_line(err)}") from None
+            raise ConfigError(f"cannot connect to the Ray cluster at {address}: {first_line(err)}") from None
         try:
             yield ray
         finally:
@@ -58,7 +59,7 @@ def ray_session(address: str | None):
                 logging_level=logging.ERROR,
             )
         except Exception as err:
-            raise ConfigError(f"could not start a local Ray: {_first_line(err)}") from None
+            raise ConfigError(f"could not start a local Ray: {first_line(err)}") from None
         yield ray
     finally:
         ray.shutdown()
@@ -81,21 +82,16 @@ def check_resources(ray, cells: list[Cell], cpus_per_cell: int) -> None:
         raise ConfigError(f"cell(s) {', '.join(gpu_cells)} ask for device cuda, but no node has a GPU")
 
 
-def _first_line(err: BaseException) -> str:
-    lines = str(err).strip().splitlines()
-    return lines[0] if lines else type(err).__name__
-
-
 def failure_line(err: BaseException, retries: int) -> str:
     """One line for a failed cell: the cell's own exception, or what happened to its worker."""
     from ray import exceptions as rex
 
     if isinstance(err, rex.RayTaskError):
         cause = err.cause
-        return f"{type(cause).__name__}: {_first_line(cause)}"
+        return f"{type(cause).__name__}: {first_line(cause)}"
     if isinstance(err, rex.WorkerCrashedError):
         return f"its worker process died {retries + 1} time(s) (killed, or out of memory)"
-    return f"{type(err).__name__}: {_first_line(err)}"
+    return f"{type(err).__name__}: {first_line(err)}"
 
 
 @dataclass
@@ -109,29 +105,32 @@ class SweepResult:
     submitted, collected (the last result in), end (Ray shut down or disconnected)."""
 
 
-def dispatch(ray, cells: list[Cell], out: Path, cpus: int, retries: int, quiet: bool, res: SweepResult):
-    """Run `cells` as Ray tasks, filling res.records as they end, with a progress bar over cells."""
+def dispatch(
+    ray, groups: list[list[Cell]], out: Path, cpus: int, retries: int, quiet: bool, res: SweepResult
+):
+    """Run each group of cells as one Ray task, the most work first, filling res.records as they end, with a
+    progress bar over cells."""
     from tqdm import tqdm
 
     token = uuid.uuid4().hex
     shutil.rmtree(out / rd().SWEEP_STARTS, ignore_errors=True)  # a killed sweep's
     (out / rd().SWEEP_STARTS).mkdir()
     rd().atomic_write(out / rd().SWEEP_TOKEN, lambda p: p.write_text(token))
-    task = ray.remote(cell_task)
+    task = ray.remote(group_task)
     refs = {}
-    for cell in cells:
+    for group in groups:
         options = dict(
             num_cpus=cpus,
-            num_gpus=1 if cell.needs_gpu() else 0,
-            name=f"aqrr-cell:{cell.name}",
+            num_gpus=1 if group[0].needs_gpu() else 0,
+            name=f"aqrr-cell:{group[0].name}" + (f"+{len(group) - 1}" if len(group) > 1 else ""),
             max_retries=retries,
             retry_exceptions=False,
         )
-        refs[task.options(**options).remote(cell, str(out / cell.name), token, cpus)] = cell
+        refs[task.options(**options).remote(group, str(out), token, cpus)] = group
     res.times["submitted"] = time.time()
     skipped = len(res.records)
     bar = tqdm(
-        total=skipped + len(cells),
+        total=skipped + sum(len(g) for g in groups),
         initial=skipped,
         desc="sweep",
         unit="cell",
@@ -144,17 +143,19 @@ def dispatch(ray, cells: list[Cell], out: Path, cpus: int, retries: int, quiet: 
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1, timeout=1.0)
             for ref in ready:
-                cell = refs.pop(ref)
+                group = refs.pop(ref)
                 try:
-                    res.records[cell.name] = ray.get(ref)
-                except Exception as err:  # the cell's own error or its worker's death: reported, not raised
-                    res.records[cell.name] = _failed(cell, out, err, retries)
-                    line = f"aqrr sweep: cell {cell.name} failed: {res.records[cell.name]['error']}"
-                    bar.write(line, file=sys.stderr)
-                bar.update(1)
+                    records = ray.get(ref)
+                except Exception as err:  # the task's own error or its worker's death: reported, not raised
+                    records = [_failed(cell, out, err, retries) for cell in group]
+                for cell, record in zip(group, records, strict=True):
+                    res.records[cell.name] = record
+                    if record["status"] == "failed":
+                        bar.write(f"aqrr sweep: cell {cell.name} failed: {record['error']}", file=sys.stderr)
+                bar.update(len(group))
             started = starts(out)
             failed = sum(r["status"] == "failed" for r in res.records.values())
-            running = sum(c.name in started for c in refs.values())
+            running = sum(c.name in started for g in refs.values() for c in g)
             bar.set_postfix(done=len(res.records) - failed, running=running, failed=failed, refresh=False)
             bar.update(0)
         res.times["collected"] = time.time()
@@ -178,15 +179,37 @@ def _failed(cell: Cell, out: Path, err: BaseException, retries: int) -> dict:
     """The record of a failed cell; its traceback goes to DIR/<name>/sweep-error.txt."""
     line = failure_line(err, retries)
     trace = re.sub(r"\x1b\[[0-9;]*m", "", getattr(err, "traceback_str", None) or str(err))  # Ray's colours
-    cell_dir = out / cell.name
-    cell_dir.mkdir(parents=True, exist_ok=True)
-    rd().atomic_write(cell_dir / rd().SWEEP_ERROR, lambda p: p.write_text(f"{line}\n\n{trace.strip()}\n"))
+    write_failure(out / cell.name, line, trace)
     return {"name": cell.name, "status": "failed", "error": line}
 
 
-def run_sweep(cells: list[Cell], out, address=None, cpus_per_cell=1, retries=2, quiet=False) -> SweepResult:
-    """Every cell of `cells` that is not complete in `out`, as Ray tasks; complete ones are kept as they are.
-    Ray is started (or connected to) only when there is something to run."""
+def plan_groups(cells: list[Cell], slots: int, max_rows: int | None = None, group: bool = True):
+    """The Ray tasks for `cells`: groups that train as one population each (aqrr.sweep.groups), capped at
+    `max_rows` rows (default: by memory), or one task per cell without `group`."""
+    if not group:
+        return [[c] for c in cells]
+    return group_cells(cells, max_rows or default_max_rows(cells, slots), slots)
+
+
+def cluster_slots(ray, cpus_per_cell: int) -> int:
+    """How many tasks of `cpus_per_cell` CPUs the connected cluster runs at once."""
+    nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+    return max(1, sum(int(n.get("CPU", 0)) // cpus_per_cell for n in nodes))
+
+
+def run_sweep(
+    cells: list[Cell],
+    out,
+    address=None,
+    cpus_per_cell=1,
+    retries=2,
+    quiet=False,
+    max_rows: int | None = None,
+    group: bool = True,
+) -> SweepResult:
+    """Every cell of `cells` that is not complete in `out`, as Ray tasks (groups of cells that train as one
+    population each, or with group=False one task per cell); complete ones are kept as they are. Ray is
+    started (or connected to) only when there is something to run."""
     t0 = time.perf_counter()
     out = Path(out).resolve()
     res = SweepResult(0, times={"start": time.time()})
@@ -203,8 +226,9 @@ def run_sweep(cells: list[Cell], out, address=None, cpus_per_cell=1, retries=2, 
             with ray_session(address) as ray:
                 res.times["connected"] = time.time()
                 check_resources(ray, todo, cpus_per_cell)
+                groups = plan_groups(todo, cluster_slots(ray, cpus_per_cell), max_rows, group)
                 out.mkdir(parents=True, exist_ok=True)
-                dispatch(ray, todo, out, cpus_per_cell, retries, quiet, res)
+                dispatch(ray, groups, out, cpus_per_cell, retries, quiet, res)
     except KeyboardInterrupt:  # Ray is shut down by now; the cells' checkpoints are kept
         res.code = 130
     res.records = {c.name: res.records.get(c.name, {"status": "interrupted"}) for c in cells}
@@ -232,9 +256,11 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-def plan_table(cells: list[Cell], out: Path) -> str:
-    """What --dry-run prints: every cell as expanded, its hash, and what a run would do with it in `out`."""
+def plan_table(cells: list[Cell], out: Path, groups: list[list[Cell]] | None = None) -> str:
+    """What --dry-run prints: every cell as expanded, its hash, what a run would do with it in `out`, and
+    the task (group) that would run it: g1 first, the most work."""
     would = {"complete": "keep", "evaluate": "evaluate", "resume": "resume", "fresh": "run"}
+    task_of = {c.name: f"g{i + 1}" for i, g in enumerate(groups or []) for c in g}
     rows = []
     for c in cells:
         evaluation = f"{c.eval_scenario} x{c.eval_maps}" if c.eval_maps else c.eval_scenario
@@ -252,10 +278,16 @@ def plan_table(cells: list[Cell], out: Path) -> str:
                 c.device,
                 c.config_hash()[:12],
                 state,
+                task_of.get(c.name, "-"),
             ]
         )
     header = ["cell", "variant", "scenario", "seeds", "episodes", "set", "eval", "device", "hash", "would"]
-    return _table(header, rows)
+    table = _table([*header, "task"], rows)
+    if groups:
+        n_rows = [sum(len(c.seeds) for c in g) for g in groups]
+        n_cells = sum(len(g) for g in groups)
+        table += f"\n{len(groups)} task(s) for {n_cells} cell(s), up to {max(n_rows)} rows each"
+    return table
 
 
 def summary_table(cells: list[Cell], res: SweepResult) -> str:
@@ -295,15 +327,20 @@ def sweep_command(args) -> int:
             if not p.is_dir():
                 raise ConfigError(f"--out {out}: {p} is a file, not a directory")
             break
+    max_rows, group = getattr(args, "max_rows", None), not getattr(args, "no_group", False)
+    slots = max(1, (os.cpu_count() or 1) // args.cpus_per_cell)
+    if max_rows is not None and group:
+        group_cells(cells, max_rows, slots)  # a cap below a cell's seeds: the one-line error, before Ray
     if args.dry_run:
-        print(plan_table(cells, out))
+        todo = [c for c in cells if cell_state(c, rd().RunDir(out / c.name)) != "complete"]
+        print(plan_table(cells, out, plan_groups(todo, slots, max_rows, group)))
         return 0
     try:
         import ray  # noqa: F401
     except ImportError:
         raise ConfigError("aqrr sweep needs Ray: pip install 'aqrr[sweep]'") from None
     address = args.address or os.environ.get("RAY_ADDRESS") or None
-    res = run_sweep(cells, out, address, args.cpus_per_cell, args.retries, args.quiet)
+    res = run_sweep(cells, out, address, args.cpus_per_cell, args.retries, args.quiet, max_rows, group)
     print(summary_table(cells, res))
     if res.code == 130:
         print(

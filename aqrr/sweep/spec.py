@@ -74,7 +74,7 @@ class Cell:
         return sorted({0, n // 4, n // 2, n - 1})
 
     def run_record(self) -> dict:
-        """The cell's config.json, as aqrr.learning.loop.run_record writes it."""
+        """The cell's config.json, as aqrr.learning.batch.run_record writes it."""
         return {
             "config": self.config.to_dict(),
             "seeds": list(self.seeds),

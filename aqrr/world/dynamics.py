@@ -96,14 +96,15 @@ class _Core:
         scenario: str,
         max_episode_steps: int,
         collision_terminates: bool,
-        progress_scale: float = REWARD_PROGRESS_SCALE,
+        progress_scale=REWARD_PROGRESS_SCALE,
     ):
         n = num_envs
         self.n = n
         self.scenario = scenario
         self.max_episode_steps = int(max_episode_steps)
         self.collision_terminates = bool(collision_terminates)
-        self.progress_scale = float(progress_scale)
+        # One scale per sub-env (a number is every sub-env's): a population trains settings that differ in it.
+        self.progress_scale = np.broadcast_to(np.asarray(progress_scale, np.float64), (n,)).copy()
         self.rngs: list[np.random.Generator | None] = [None] * n
         self.table = np.zeros((_ROWS, n))
         self.table[:_M], self.table[_M : 2 * _M] = PAD_ROW[0], PAD_ROW[1]
@@ -287,7 +288,7 @@ def _reward_kernel(
 ):
     """The step's reward and flags, from the move's collision flags and the goal distance before it.
 
-    Rows of r [5, N]: progress scale (d_prev - d_now) / diagonal (scale: the env's progress_scale), turn
+    Rows of r [5, N]: progress scale (d_prev - d_now) / diagonal (scale [N]: each sub-env's own), turn
     (REWARD_TURN unless straight), near (REWARD_NEAR when the clearance is under NEAR_DISTANCE), terminal
     (REWARD_GOAL on success, REWARD_COLLISION on a collision), and their sum. Rows of f [5, N]: success,
     collision, near, terminated, truncated. A sub-env that only autoreset this step (auto) gets zeros and
@@ -298,7 +299,7 @@ def _reward_kernel(
         success = t[_DIST, i] <= GOAL_RADIUS and not collision[i] and live
         hit = collision[i] and live
         near = clearance[i] < NEAR_DISTANCE and live
-        progress = (d_prev[i] - t[_DIST, i]) * (scale / DIAGONAL) * (1.0 if live else 0.0)
+        progress = (d_prev[i] - t[_DIST, i]) * (scale[i] / DIAGONAL) * (1.0 if live else 0.0)
         turn = turn_rewards[actions[i]] if live else 0.0
         near_r = REWARD_NEAR if near else 0.0
         terminal = REWARD_GOAL * (1.0 if success else 0.0) + REWARD_COLLISION * (1.0 if hit else 0.0)

@@ -145,7 +145,7 @@ class PathPlanningVectorEnv(VectorEnv):
     ``reset(options={"maps": [Map or None, ...]})`` gives maps explicitly.
     Attributes: ``positions`` [N, 2], ``headings`` [N], ``starts``/``goals`` [N, 2], ``obstacles``
     [N, MAX_OBSTACLES, 3] padded with PAD_ROW (radius 0, far outside the square), ``obstacle_counts`` [N],
-    ``map_seeds`` [N] (-1 on ``fixed``).
+    ``map_seeds`` [N] (-1 on ``fixed``). ``progress_scale`` is one number, or one per sub-env.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": ["rgb_array"], "render_fps": 10}
@@ -156,10 +156,13 @@ class PathPlanningVectorEnv(VectorEnv):
         scenario: str = "fixed",
         max_episode_steps: int = 1000,
         collision_terminates: bool = True,
-        progress_scale: float = REWARD_PROGRESS_SCALE,
+        progress_scale: float | np.ndarray = REWARD_PROGRESS_SCALE,
         render_mode: str | None = None,
     ):
         _check_kwargs(scenario, max_episode_steps, render_mode, self.metadata["render_modes"])
+        scales = np.asarray(progress_scale, np.float64)
+        if scales.ndim > 1 or (scales.ndim == 1 and len(scales) != int(num_envs)):
+            raise ValueError(f"progress_scale must be a number or {int(num_envs)} numbers, got {scales}")
         self.num_envs = int(num_envs)
         self.scenario = scenario
         self.render_mode = render_mode
