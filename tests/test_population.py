@@ -67,8 +67,8 @@ def test_the_learner_doc_lists_exactly_the_per_row_fields():
     from pathlib import Path
 
     text = (Path(__file__).parents[1] / "docs" / "learner.md").read_text()
-    line = next(ln for ln in text.splitlines() if ln.startswith("Per-row fields:"))
-    assert [w.strip(" `.") for w in line.split(":", 1)[1].split(",")] == list(PER_ROW_FIELDS)
+    paragraph = text[text.index("Per-row fields:") :].split("\n\n")[0].replace("\n", " ")
+    assert [w.strip(" `.") for w in paragraph.split(":", 1)[1].split(",")] == list(PER_ROW_FIELDS)
 
 
 def test_power_per_row_equals_the_one_setting_form():

@@ -203,8 +203,14 @@ def test_dry_run_prints_the_grid_expanded_and_runs_nothing(tmp_path, capsys):
     assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--dry-run"]) == 0
     rows = capsys.readouterr().out.splitlines()
     names = ["ddqn-fixed", "ddqn-gamma0.6", "ddqn-gamma0.9", "aqrr-gamma0.6", "aqrr-gamma0.9"]
-    assert [r.split()[0] for r in rows[1:]] == names  # explicit cells first, then the product, in order
-    assert all(r.split()[-1] == "run" for r in rows[1:])
+    assert [r.split()[0] for r in rows[1:-1]] == names  # explicit cells first, then the product, in order
+    assert all(r.split()[-2] == "run" for r in rows[1:-1])
+    tasks = {r.split()[0]: r.split()[-1] for r in rows[1:-1]}
+    assert tasks["ddqn-gamma0.6"] == tasks["ddqn-gamma0.9"] != tasks["ddqn-fixed"]  # A's SMALL set differs
+    assert tasks["aqrr-gamma0.6"] == tasks["aqrr-gamma0.9"] != tasks["ddqn-gamma0.6"]
+    assert rows[-1] == "3 task(s) for 5 cell(s), up to 4 rows each"
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--dry-run", "--no-group"]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == "5 task(s) for 5 cell(s), up to 2 rows each"
     assert not (tmp_path / "out").exists()
 
 

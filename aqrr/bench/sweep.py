@@ -96,7 +96,7 @@ def run_once(cells: list[Cell], nodes: int, root: Path) -> dict:
     start_s = time.perf_counter() - t0
     out = root / f"{nodes}-node"
     try:
-        res = run_sweep(cells, out, address=cluster.address, quiet=True)
+        res = run_sweep(cells, out, address=cluster.address, quiet=True, group=False)  # the per-cell runner
         floor_s = ray_floor(cluster.address)
     finally:
         cluster.shutdown()

@@ -373,9 +373,10 @@ class Replay:
         B = cfg.batch_size
         m = math.ceil(B * cfg.expand_c)
         cand = ring.uniform(streams.uniform(m, rows, drawing), rows)
-        stored = key if rows is None else key[rows]
+        # Only the candidates' keys: copying out the rows' whole key column first cost more than the rest.
+        stored = key.gather(1, cand) if rows is None else key[rows[:, None], cand]
         keys = streams.uniform(prioritized_keys(m, B, cfg.top_h), rows, drawing)
-        pick = reward_prioritized(stored.gather(1, cand), B, cfg.top_h, keys)
+        pick = reward_prioritized(stored, B, cfg.top_h, keys)
         return cand.gather(1, pick)
 
     @torch.no_grad()

@@ -31,6 +31,7 @@ class Rows:
             if name != "snapshot_every":  # None has no array form: snapshot_period stands for it
                 setattr(self, name, np.array([getattr(c, name) for c in cfgs]))
         self.snapshot_period = np.array([c.snapshot_period for c in cfgs], np.int64)
+        self._schedules = self.grouped(("eps_start", "eps_end", "eps_decay_episodes"))  # asked every step
 
     def __len__(self) -> int:
         return len(self.cfgs)
@@ -52,7 +53,7 @@ class Rows:
         """ε of each row at its episode index [E], by its own schedule (Config.epsilon)."""
         episode = np.asarray(episode)
         out = np.empty(len(self))
-        for cfg, pos in self.grouped(("eps_start", "eps_end", "eps_decay_episodes")):
+        for cfg, pos in self._schedules:
             out[pos] = cfg.epsilon(episode[pos])
         return out
 

@@ -38,8 +38,12 @@ def cost(cells: list[Cell]) -> int:
 def row_bytes(cell: Cell, obs_dim: int = 10, n_actions: int = 5) -> int:
     """About how many bytes one row of `cell` holds while it trains: replay (with the target cache), the
     episode stager, the nets (online, K snapshots, Adam's two moments) and PER_ROW_OVERHEAD."""
+    from aqrr.learning.replay import extra_fields  # imports torch: late, as aqrr.sweep.cell explains
+
     cfg = cell.config
-    record = 3 + 2 * (obs_dim + 1) + (cfg.avg_k * n_actions if cfg.target_cache else 0) + obs_dim + 2
+    widths = {"immediate": 1, "discount2": 1, "next_obs2": obs_dim}
+    record = 3 + 2 * (obs_dim + 1) + (cfg.avg_k * n_actions if cfg.target_cache else 0)
+    record += sum(widths[name] for name in extra_fields(cfg))
     replay = 4 * record * cfg.buffer_size
     stager = cfg.max_episode_steps * (2 * 4 * obs_dim + 8 + 8 + 1)
     sizes = (obs_dim, *cfg.hidden, n_actions)
