@@ -454,6 +454,24 @@ def test_a_diverging_cell_fails_alone_in_one_line(cluster, reference, tmp_path):
 
 
 @RAY
+def test_cells_that_share_a_batch_run_as_one_task_each_as_alone(cluster, reference, tmp_path):
+    # Two episodes each: their group's work (8 row-episodes) is no more than one node's share of the sweep's
+    # (16), so the group is not split to give both nodes work.
+    twins = [
+        B | {"name": f"aqrr-random-{g}", "episodes": 2, "set": {**SMALL, "gamma": g}} for g in (0.6, 0.9)
+    ]
+    out = tmp_path / "out"
+    run = cluster.sweep(write_spec(tmp_path / "spec.yaml", [A, *twins]), out, "--max-rows", "4")
+    assert run.returncode == 0, run.stderr
+    assert statuses(run.stdout) == dict.fromkeys([A["name"], *(t["name"] for t in twins)], "ran")
+    for cell in (A, *twins):
+        assert_same_cell(out / cell["name"], reference(cell))
+    assert [marker(out / t["name"])["group_size"] for t in twins] == [2, 2]
+    assert marker(out / A["name"])["group_size"] == 1
+    assert marker(out / twins[0]["name"])["started_at"] == marker(out / twins[1]["name"])["started_at"]
+
+
+@RAY
 def test_more_cpus_per_cell_than_a_node_has_is_refused_before_anything_is_written(cluster, tmp_path):
     run = cluster.sweep(write_spec(tmp_path / "spec.yaml", [A]), tmp_path / "out", "--cpus-per-cell", "2")
     assert run.returncode == 2 and not (tmp_path / "out").exists()

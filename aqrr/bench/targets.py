@@ -45,6 +45,7 @@ class Target:
 
 LEARNER = "aqrr bench"
 SWEEP = "python -m aqrr.bench.sweep"
+GROUPS = "python -m aqrr.bench.groups"
 
 TARGETS = (
     Target(
@@ -62,6 +63,7 @@ TARGETS = (
         "%",
         at_most=True,
     ),
+    Target("grouping", GROUPS, "12 settings x 20 seeds: --no-group's wall time over grouped", 1.5, "x"),
 )
 
 

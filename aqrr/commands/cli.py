@@ -166,10 +166,10 @@ def _add_sweep(sub) -> None:
     p = sub.add_parser(
         "sweep",
         help="a SPEC's grid of trainings as Ray tasks, on this machine or a cluster",
-        description="Run every cell of SPEC (a YAML grid of trainings) as `aqrr train` plus `aqrr evaluate` "
-        "into DIR/<name>/, on Ray: cells that may share a batch train as one population per task (each "
-        "cell's files as if alone). A rerun keeps finished cells, resumes interrupted ones and "
-        "retrains changed ones. Exit code 0: all finished, 1: a cell failed, 2: bad input. "
+        description="Run every cell of SPEC (a YAML grid of trainings) as `aqrr train` + `aqrr evaluate` "
+        "into DIR/<name>/ on Ray, cells that may share a batch as one population per task. A rerun "
+        "keeps finished cells, resumes interrupted ones, retrains changed ones. Exit code 0: all "
+        "finished, 1: a cell failed, 2: bad input. "
         "See docs/sweep.md.",
     )
     p.add_argument("spec", type=Path, help="the sweep's YAML file")

@@ -117,6 +117,17 @@ def run_cell(cell: Cell, cell_dir: str | Path, threads: int | None = None, extra
     return _evaluate_and_mark(cell, rundir, state, timing, extra)
 
 
+def peak_rss_mb() -> float | None:
+    """This process's peak resident memory so far (a Ray worker's spans the tasks it ran), in MB; None where
+    the OS does not say."""
+    try:
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KB on Linux
+    except (ImportError, OSError):
+        return None
+
+
 def _skipped(rundir: RunDir) -> dict:
     rundir.clear_checkpoints()  # left by a run killed between its marker and this cleanup
     return dict(read_json(rundir / rd().SWEEP_MARKER), status="skipped")
@@ -138,6 +149,7 @@ def _evaluate_and_mark(cell: Cell, rundir: RunDir, state: str, timing: dict, ext
         "import_s": timing["import_s"],
         "started_at": timing["started_at"],
         "finished_at": time.time(),
+        "peak_rss_mb": peak_rss_mb(),
         "host": socket.gethostname(),
         **(extra or {}),
         "definition": cell.definition(),
@@ -157,6 +169,7 @@ def run_group(cells: list[Cell], out: str | Path, threads: int | None = None, ex
     group resumes when it is the same group again, and trains afresh otherwise."""
     if len(cells) == 1:
         cell_dir = Path(out) / cells[0].name
+        extra = dict(extra or {}, group_size=1)
         return [_guarded(cells[0], cell_dir, lambda: run_cell(cells[0], cell_dir, threads, extra))]
     entered = time.time()
     import torch
