@@ -258,3 +258,33 @@ def test_the_sweep_command_checks_the_row_cap_before_anything_runs(tmp_path, cap
     assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--max-rows", "2", "--no-group",
                  "--dry-run"]) == 0  # fmt: skip
     assert "1 task(s) for 1 cell(s), up to 3 rows each" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--repeat", "0"], "--repeat must be at least 1"),
+        (["--spec", "/nonexistent.yaml"], "cannot read SPEC"),
+    ],
+)
+def test_the_grouping_benchmark_refuses_bad_input_in_one_line(capsys, argv, message):
+    from aqrr.bench.groups import main as groups_main
+
+    with pytest.raises(SystemExit) as stop:
+        groups_main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and message in err[-1] and "Traceback" not in "".join(err)
+
+
+def test_the_grouping_benchmark_reports_the_pairwise_ratio_against_its_target():
+    from aqrr.bench.groups import report
+
+    run = {"wall_s": 10.0, "agent_updates_per_s": 1000.0, "tasks": 2, "peak_rss_mb": 500.0}
+    result = {
+        "setup": {"cells": 12, "spec": "grid-12.yaml"},
+        "median": {"grouped": run, "ungrouped": dict(run, wall_s=16.0, tasks=12)},
+        "ratio": {"pairs": [1.6, 1.4], "median": 1.5, "target": ">= 1.5x", "met": True},
+    }
+    text = report(result)
+    assert "ungrouped / grouped wall: 1.50x (pairs 1.60, 1.40); >= 1.5x: met" in text
+    assert "grouped    wall 10.0 s" in text and "12 task(s)" in text

@@ -174,12 +174,12 @@ def settle(job: Training, res: RowsResult) -> list[TrainResult]:
     sizes = (obs_dim, *job.cfg.hidden, n_actions)
     for i, setting in enumerate(job.settings):
         idx = np.flatnonzero(row_setting == i)
-        seeds = list(setting.seeds)
+        seeds, mine = list(setting.seeds), set(idx.tolist())
         episodes = res.episodes[res.episodes["row"].isin(idx)].drop(columns="row")
         episodes = episodes.sort_values(["seed", "episode"]).reset_index(drop=True)
         weights = unflatten(res.flat[torch.from_numpy(idx)], sizes)
         traces = sorted(
-            ({k: v for k, v in t.items() if k != "row"} for t in res.traces if t["row"] in set(idx.tolist())),
+            ({k: v for k, v in t.items() if k != "row"} for t in res.traces if t["row"] in mine),
             key=lambda t: (seeds.index(t["seed"]), t["episode"]),
         )
         metrics = summarise(
@@ -189,6 +189,7 @@ def settle(job: Training, res: RowsResult) -> list[TrainResult]:
             int(res.grad_steps[idx].sum()),
             len(idx),
             int(res.cache_rows[idx].sum()),
+            rows_in_batch=len(row_setting),
         )
         if setting.out is not None:
             rundir = RunDir(setting.out)
@@ -207,14 +208,22 @@ def write_outputs(rundir: RunDir, episodes, weights, traces, metrics, seeds, cfg
 
 
 def summarise(
-    episodes: pd.DataFrame, elapsed: float, lockstep_steps: int, gradient_steps: int, E: int, cache_rows: int
+    episodes: pd.DataFrame,
+    elapsed: float,
+    lockstep_steps: int,
+    gradient_steps: int,
+    E: int,
+    cache_rows: int,
+    rows_in_batch: int | None = None,
 ) -> dict:
+    """A setting's metrics.json. Its wall time is its batch's; per training, over the batch's rows (a
+    population's settings share the time)."""
     last = episodes[episodes["episode"] >= episodes["episode"].max() - 9]
     return {
         "n_seeds": E,
         "episodes": int(episodes["episode"].max()) + 1 if len(episodes) else 0,
         "wall_time_s": elapsed,
-        "wall_time_per_training_s": elapsed / E,
+        "wall_time_per_training_s": elapsed / (rows_in_batch or E),
         "lockstep_steps": lockstep_steps,
         "env_steps": int(episodes["steps"].sum()),
         "gradient_steps": gradient_steps,

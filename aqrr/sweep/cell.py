@@ -218,8 +218,14 @@ def run_group(cells: list[Cell], out: str | Path, threads: int | None = None, ex
     for c in cells:
         if c.name not in records:
             rundir = dirs[c.name]
+            if states[c.name] == "evaluate":  # trained before: it trained with no one this time
+                mine, own = dict(timing, train_s=0.0), dict(extra, group_size=1)
+            else:
+                mine, own = timing, extra
             records[c.name] = _guarded(
-                c, rundir.path, lambda c=c, r=rundir: _evaluate_and_mark(c, r, states[c.name], timing, extra)
+                c,
+                rundir.path,
+                lambda c=c, r=rundir, t=mine, x=own: _evaluate_and_mark(c, r, states[c.name], t, x),
             )
     return [records[c.name] for c in cells]
 

@@ -95,7 +95,8 @@ def load_cell(path: Path, last: int) -> tuple[pd.DataFrame, dict, int]:
         maps = int(table.groupby("seed")["map_seed"].nunique().max())
     m = json.loads((path / MARKER).read_text())
     timing = {
-        "cell_s": float(m.get("train_s", np.nan)) + float(m.get("eval_s", np.nan)),
+        # A group's cells share its training's time (aqrr.sweep.groups): each counts its share.
+        "cell_s": float(m.get("train_s", np.nan)) / m.get("group_size", 1) + float(m.get("eval_s", np.nan)),
         "started": float(m.get("started_at", np.nan)),
         "finished": float(m.get("finished_at", np.nan)),
     }
