@@ -516,11 +516,12 @@ def test_killing_the_parent_ends_its_workers_and_their_helpers(tmp_path):
     proc = subprocess.Popen(cmd, start_new_session=True, env={**os.environ, "TMPDIR": str(tmp)})
     try:
         deadline = time.monotonic() + 240
-        while not all((out / "shards" / k / "config.json").exists() for k in "01"):
+        # The parent, two workers, the forkserver and the resource tracker (a worker writes no file before its
+        # first checkpoint).
+        while len(_session(proc.pid)) < 5:
             assert proc.poll() is None and time.monotonic() < deadline, "the workers never started"
             time.sleep(0.1)
-        time.sleep(1.0)  # into the training
-        assert len(_session(proc.pid)) >= 5  # the parent, two workers, the forkserver, the resource tracker
+        time.sleep(3.0)  # into the training
         assert list(tmp.glob("pymp-*"))
         proc.kill()
         proc.wait(timeout=10)
