@@ -55,6 +55,7 @@ stages:
       -p runs runs -p out reports
       -p last_episodes ${report.last_episodes} -p n_resamples ${report.n_resamples}
       -p bootstrap_seed ${report.bootstrap_seed} -p random_maps_shown ${report.random_maps_shown}
+      -p params_file params.yaml
       && jupyter nbconvert --to html --no-input --log-level WARN runs/report.ipynb --output-dir reports/notebooks
     deps:
       - aqrr
@@ -89,6 +90,7 @@ stages:
       - runs/random/aqrr.ipynb
     params:
       - report
+      - verdicts
     # reports/ item by item: the sensitivity stage writes reports/sensitivity.md and reports/sensitivity/.
     outs:
       - runs/report.ipynb
@@ -151,7 +153,7 @@ stages:
       | papermill --no-progress-bar - runs/sensitivity.ipynb
       -p runs runs/sensitivity -p out reports
       -p last_episodes ${report.last_episodes} -p n_resamples ${report.n_resamples}
-      -p bootstrap_seed ${report.bootstrap_seed}
+      -p bootstrap_seed ${report.bootstrap_seed} -p params_file params.yaml
     deps:
       - aqrr
       - notebooks/sensitivity.py
@@ -166,6 +168,7 @@ stages:
       - runs/sensitivity/shaping
     params:
       - report
+      - verdicts
     outs:
       - runs/sensitivity.ipynb
       - reports/sensitivity.md:

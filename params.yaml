@@ -45,6 +45,29 @@ report:
   bootstrap_seed: 0
   random_maps_shown: 6  # the paper's Fig. 10 shows six random maps
 
+# How both reports turn a test into a verdict (aqrr/study/verdicts.py). Declared before the run that the
+# reports show; a claim of equality is judged by a TOST at these margins, never by a CI that contains 0.
+verdicts:
+  alpha: 0.05          # family-wise level of the Holm correction, and each TOST's level
+  min_tail: 100        # resamples a p at its Holm threshold rests on, at least
+  resamples: 200000    # paired bootstrap resamples of every test in a declared family: >= 2 * min_tail * m / alpha
+  # Equivalence margins, in each measure's unit, with why they are that size. A difference inside a margin
+  # is one the study treats as no difference in practice.
+  margins:
+    average_reward_per_step: 0.01   # about a tenth of DDQN's reward per step on the fixed map (0.1) and under a
+                                    # sixth of redistribution's gain over it: smaller changes move no ranking in Tables 2/3
+    reward_per_step_pooled: 0.01    # the same size for the ratio of sums (the two share a scale)
+    average_return: 1.0             # a tenth of DDQN's return on the fixed map; one goal reward (+10) in ten episodes
+    success: 0.05                   # five points of success rate: one more success in twenty episodes
+    success_steps: 2.0              # two steps, 2-3% of a successful episode's 60-90 steps
+    episodes_to_streak: 5.0         # five episodes, 5% of a training's 100
+    return_std: 0.5                 # half a unit of return's spread over the last ten episodes
+    success_return_std: 0.5         # the same for successful episodes only
+    greedy_success: 0.05            # five points of greedy success rate
+    greedy_optimality: 0.03         # 3% longer than the shortest path
+    pct: 5.0                        # a % lead over DDQN, in points: half the paper's claimed AQRR gain (8.33-11.43%)
+    pp: 5.0                         # a change of a % lead, in percentage points: the same half
+
 # The sensitivity study (aqrr/study/sensitivity/questions.py, reports/sensitivity.md): every cell trains seeds 0..seeds-1
 # for `episodes` episodes (the budget question 3x as many), over `config` above, evaluated greedily on
 # eval.maps held-out maps; the blocked-scenario question trains blocked_seeds, a full study cell's.

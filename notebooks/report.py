@@ -25,11 +25,13 @@ import os
 import time
 from pathlib import Path
 
+import yaml
 from IPython.display import Markdown, display
 
 from aqrr.learning import variants
 from aqrr.study.options import Options
 from aqrr.study.reproduction.report import write_reproduction_report
+from aqrr.study.verdicts import Rules
 from aqrr.world.scenarios import SCENARIOS, study_scenarios
 
 # %% tags=["parameters"]
@@ -39,6 +41,7 @@ last_episodes = 10  # return, steps and reward per step are taken over the last 
 n_resamples = 5000  # bootstrap resamples per interval
 bootstrap_seed = 0
 random_maps_shown = 6  # held-out random maps drawn in the paths figure (the paper's Fig. 10 has six)
+params_file = "params.yaml"  # its `verdicts` section: margins, level, test resamples
 
 # %%
 started = time.time()
@@ -46,6 +49,7 @@ opt = Options(
     last=int(last_episodes),
     n_resamples=int(n_resamples),
     seed=int(bootstrap_seed),
+    rules=Rules.from_params(yaml.safe_load(Path(params_file).read_text())["verdicts"]),
     random_maps_shown=int(random_maps_shown),
 )
 readme = write_reproduction_report(runs, out, opt, started=started)

@@ -26,10 +26,12 @@
 import time
 from pathlib import Path
 
+import yaml
 from IPython.display import Markdown, display
 
 from aqrr.study.options import Options
 from aqrr.study.sensitivity.report import write_sensitivity_report
+from aqrr.study.verdicts import Rules
 
 # %% tags=["parameters"]
 runs = "runs/sensitivity"  # the sweeps' folder: <runs>/<sweep>/<cell>/
@@ -37,10 +39,16 @@ out = "reports"
 last_episodes = 10  # measures over the last episodes of each training, as in the main report
 n_resamples = 5000  # bootstrap resamples per interval
 bootstrap_seed = 0
+params_file = "params.yaml"  # its `verdicts` section: margins, level, test resamples
 
 # %%
 started = time.time()
-opt = Options(last=int(last_episodes), n_resamples=int(n_resamples), seed=int(bootstrap_seed))
+opt = Options(
+    last=int(last_episodes),
+    n_resamples=int(n_resamples),
+    seed=int(bootstrap_seed),
+    rules=Rules.from_params(yaml.safe_load(Path(params_file).read_text())["verdicts"]),
+)
 report = write_sensitivity_report(runs, out, opt, started=started)
 print(f"wrote {report} in {time.time() - started:.1f} s")
 

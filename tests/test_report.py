@@ -6,13 +6,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import yaml
 
 from aqrr.evaluation.summary import per_training
 from aqrr.learning import variants
 from aqrr.learning.rundir import RunDir
+from aqrr.study import verdicts
 from aqrr.study.options import Options
 from aqrr.study.reproduction import claims, report, summary, tables
 from aqrr.world.scenarios import SCENARIOS, study_scenarios
+
+REPO = Path(__file__).resolve().parents[1]
+QUICK = verdicts.Rules.from_params_file(REPO / "params.yaml", min_tail=1, resamples=2000)
 
 
 def _episodes(seeds: int, episodes: int, ret, steps) -> pd.DataFrame:
@@ -83,9 +88,11 @@ def _study(aqrr_gain: float) -> dict:
 
 
 def test_claims_follow_the_numbers():
-    opt = Options(n_resamples=500)
+    margins = yaml.safe_load((REPO / "params.yaml").read_text())["verdicts"]["margins"]
+    rules = verdicts.Rules(min_tail=1, resamples=2000, margins=margins)
+    opt = Options(n_resamples=500, rules=rules)
     # 2000 resamples: the smallest p is 2 / 2001, small enough to survive Holm over the 28 claims with one.
-    better = claims.claims(_study(aqrr_gain=1.0), Options(n_resamples=2000)).set_index("claim")
+    better = claims.claims(_study(aqrr_gain=1.0), Options(n_resamples=2000, rules=rules)).set_index("claim")
     verdict = better["verdict"]
     assert verdict["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "supported"
     # One batched wall-clock figure per variant cannot test per-training times, whichever is shorter.
@@ -93,22 +100,24 @@ def test_claims_follow_the_numbers():
     assert verdict["fixed: AQRR-DDQN improves reward per step over DDQN"] == "supported"
     # 1/5 higher reward per step is a 20% improvement: the paper's 11.43% lies below our CI.
     size = "fixed: AQRR-DDQN improves it by about 11.43% (the paper's figure)"
-    assert verdict[size] == "supported, larger effect"
+    assert verdict[size] == "direction reproduced, size not reproduced"
+    assert better.loc[size, "label"].startswith(verdict[size] + " (paper 11.43%, ours +20.0% [")
     # The paper's own Table 2 gives 0.105 / 0.093 - 1 = 12.90%, not its text's 11.43%.
     assert better.loc[size, "evidence"].endswith("(ours larger); its Tables 2/3 give 12.90%, outside it")
     assert better.loc[size, "unpaired"].startswith("unpaired 20.")
     assert better.loc[size, "survives_holm"] == "yes"  # every resample on one side: 28 x 2 / 2001 < 0.05
-    # Every episode succeeds in 50 steps for every variant: no difference in steps or in the time analogue.
-    assert verdict["fixed: AQRR-DDQN has the fewest average steps (Table 2)"] == "no difference"
-    assert better.loc["fixed: AQRR-DDQN has the fewest average steps (Table 2)", "survives_holm"] == "n/a"
+    # Every episode succeeds in 50 steps for every variant: equal steps, shown (every difference is 0).
+    assert verdict["fixed: AQRR-DDQN has the fewest average steps (Table 2)"] == "equivalent"
+    assert better.loc["fixed: AQRR-DDQN has the fewest average steps (Table 2)", "survives_holm"] == "yes"
     # Clearly worse: the other way, significantly.
     worse = claims.claims(_study(aqrr_gain=-1.0), opt).set_index("claim")["verdict"]
     assert worse["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "contradicted"
     assert worse["random: AQRR-DDQN improves reward per step over DDQN"] == "contradicted"
-    # A hair worse, within the noise: the paired CI contains no effect.
+    # A hair worse, within the noise: the paired CI contains no effect, and the TOST places it well
+    # inside the margins (0.01 in reward per step, 5 points of %).
     tie = claims.claims(_study(aqrr_gain=-0.0005), opt).set_index("claim")["verdict"]
-    assert tie["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "no difference"
-    assert tie["fixed: AQRR-DDQN improves reward per step over DDQN"] == "no difference"
+    assert tie["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "equivalent"
+    assert tie["fixed: AQRR-DDQN improves reward per step over DDQN"] == "equivalent"
 
 
 def test_ablation_and_improvement_tables():
@@ -231,7 +240,7 @@ def test_a_scenario_and_a_variant_registered_later_appear_in_the_report(tmp_path
     # In registry order: the new variant after every other.
     assert list(study) == [(s, v) for s in ("fixed", "maze") for v in ("ddqn", "aqrr", "wide")]
     readme = report.write_reproduction_report(
-        runs, tmp_path / "reports", Options(n_resamples=50), render=False
+        runs, tmp_path / "reports", Options(n_resamples=50, rules=QUICK), render=False
     )
     out = tmp_path / "reports"
 

@@ -8,17 +8,22 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import yaml
 
+from aqrr.errors import ConfigError
 from aqrr.evaluation import summary
 from aqrr.learning import variants
-from aqrr.study import paired, trainings
+from aqrr.study import paired, trainings, verdicts
 from aqrr.study.options import Options
 from aqrr.study.reproduction import claims, difficulty, report, tables
 from aqrr.world import maps
 from aqrr.world.scenarios import SCENARIOS, Scenario, study_scenarios
 
 REPO = Path(__file__).resolve().parents[1]
-OPT = Options(n_resamples=999)
+MARGINS = yaml.safe_load((REPO / "params.yaml").read_text())["verdicts"]["margins"]
+# One resample in the tail at a Holm threshold, so that a family's tests stay quick here.
+OPT = Options(n_resamples=999, rules=verdicts.Rules(min_tail=1, resamples=999, margins=MARGINS))
+FAMILY = verdicts.Rules(min_tail=1, resamples=2000, margins=MARGINS)
 N = 20  # seeds of the hand-made comparisons
 
 
@@ -40,7 +45,7 @@ def _plus_minus(scale: float) -> np.ndarray:
 
 def test_supported_when_every_paired_ci_is_on_the_papers_side():
     y = _base()
-    c = claims.compare(y + 1, {"ddqn": y, "ms_ddqn": y - 2}, higher=True, opt=OPT)
+    c = claims.compare(y + 1, {"ddqn": y, "ms_ddqn": y - 2}, higher=True, opt=OPT, metric="average_return")
     assert c["verdict"] == "supported"
     # Constant differences: every resample on one side, p = 2 / (1 + 999) for both, and the claim's p is the
     # larger of the two (each comparison must hold).
@@ -50,19 +55,27 @@ def test_supported_when_every_paired_ci_is_on_the_papers_side():
 
 def test_contradicted_when_some_paired_ci_is_on_the_other_side():
     y = _base()
-    c = claims.compare(y - 1, {"ddqn": y, "ms_ddqn": y + _plus_minus(1)}, higher=True, opt=OPT)
+    c = claims.compare(
+        y - 1, {"ddqn": y, "ms_ddqn": y + _plus_minus(1)}, higher=True, opt=OPT, metric="average_return"
+    )
     assert c["verdict"] == "contradicted"
     assert c["p_value"] == pytest.approx(2 / 1000)  # the smallest among those pointing the other way
     # Lower is better: fewer steps by 1 everywhere is the paper's way.
-    assert claims.compare(y - 1, {"ddqn": y}, higher=False, opt=OPT)["verdict"] == "supported"
+    assert (
+        claims.compare(y - 1, {"ddqn": y}, higher=False, opt=OPT, metric="average_return")["verdict"]
+        == "supported"
+    )
 
 
-def test_no_difference_when_every_paired_ci_contains_zero():
+def test_equivalent_or_inconclusive_when_every_paired_ci_contains_zero():
     # Per-seed differences +1, -1, +1, ...: their mean is 0 and the bootstrap of it is symmetric about 0,
-    # so the percentile CI contains 0, though an unpaired comparison of the two columns would too.
+    # so the percentile CI (about ±0.45) contains 0. Whether that is equivalence is the TOST's to say:
+    # within the return's margin of ±1 it is, within the optimality ratio's ±0.03 it is not.
     y = _base()
-    c = claims.compare(y + _plus_minus(1), {"ddqn": y}, higher=True, opt=OPT)
-    assert c["verdict"] == "no difference"
+    c = claims.compare(y + _plus_minus(1), {"ddqn": y}, higher=True, opt=OPT, metric="average_return")
+    assert c["verdict"] == "equivalent" and c["p_value"] < 0.05
+    c = claims.compare(y + _plus_minus(1), {"ddqn": y}, higher=True, opt=OPT, metric="greedy_optimality")
+    assert c["verdict"] == "inconclusive"
     # A resampled mean is (2k - 20) / 20 for k ~ Binomial(20, 1/2) plus rounding: p is about twice
     # P(k <= 10) = 2 x 0.588, capped at 1, or twice P(k < 10) = 0.82 where rounding puts the ties above 0.
     assert c["p_value"] > 0.8
@@ -71,7 +84,9 @@ def test_no_difference_when_every_paired_ci_contains_zero():
 
 def test_partly_supported_when_some_cis_are_on_the_papers_side_and_the_rest_contain_zero():
     y = _base()
-    c = claims.compare(y + 1, {"ddqn": y, "ms_ddqn": y + 1 + _plus_minus(1)}, higher=True, opt=OPT)
+    c = claims.compare(
+        y + 1, {"ddqn": y, "ms_ddqn": y + 1 + _plus_minus(1)}, higher=True, opt=OPT, metric="average_return"
+    )
     assert c["verdict"] == "partly supported"
     assert c["p_value"] > 0.8  # the largest: the ms_ddqn comparison's, which decides nothing
 
@@ -79,7 +94,7 @@ def test_partly_supported_when_some_cis_are_on_the_papers_side_and_the_rest_cont
 def test_not_testable_with_fewer_than_two_pairs():
     # No training of the target has a value (no successful last episode): nothing to pair.
     y = _base()
-    c = claims.compare(_series([np.nan] * N), {"ddqn": y}, higher=False, opt=OPT)
+    c = claims.compare(_series([np.nan] * N), {"ddqn": y}, higher=False, opt=OPT, metric="average_return")
     assert c["verdict"] == "not testable here" and np.isnan(c["p_value"])
 
 
@@ -103,9 +118,10 @@ def test_size_verdicts_of_a_constant_improvement():
     # x = 1.2 y on every seed: the paired ratio is 20% on every resample, CI [20, 20].
     pair = _ratio(1.2)
     assert (pair.est.value, pair.est.low, pair.est.high) == pytest.approx((20.0, 20.0, 20.0))
-    assert claims.size_verdict(pair, 11.43) == ("supported, larger effect", pytest.approx(2 / 1000))
+    reproduced = "direction reproduced, size not reproduced"
+    assert claims.size_verdict(pair, 11.43) == (reproduced, pytest.approx(2 / 1000))  # ours larger
     assert claims.size_verdict(pair, 20.0)[0] == "supported"  # the figure is inside the CI
-    assert claims.size_verdict(pair, 30.0)[0] == "not supported"  # ours smaller, though positive
+    assert claims.size_verdict(pair, 30.0)[0] == reproduced  # ours smaller, though positive
     assert claims.size_verdict(_ratio(0.9), 5.0)[0] == "contradicted"
 
 
@@ -119,7 +135,7 @@ def test_size_verdicts_of_a_noisy_improvement():
     assert claims.size_verdict(wide, 5.38)[0] == "inconclusive"
     # Ratios 1.01 and 0.99: the CI stays within about +-0.5%, holding 0 and excluding the paper's 5%.
     narrow = paired.ratio_pct(_series(1 + _plus_minus(0.01)), y, **OPT.boot)
-    assert claims.size_verdict(narrow, 5.0)[0] == "no difference"
+    assert claims.size_verdict(narrow, 5.0)[0] == "not supported"
 
 
 def _study(aqrr_gain: float) -> dict:
@@ -140,7 +156,7 @@ def _study(aqrr_gain: float) -> dict:
 
 
 def test_the_time_claims_are_not_testable_here_and_their_analogue_is():
-    cl = claims.claims(_study(aqrr_gain=1.0), Options(n_resamples=200)).set_index("claim")
+    cl = claims.claims(_study(aqrr_gain=1.0), Options(n_resamples=200, rules=FAMILY)).set_index("claim")
     time_rows = cl[cl.index.str.contains("shortest average time \\(|shortens the average time")]
     assert len(time_rows) == 4 and set(time_rows.verdict) == {"not testable here"}
     assert time_rows.evidence.str.contains("one batched wall-clock figure per variant").all()
@@ -148,7 +164,7 @@ def test_the_time_claims_are_not_testable_here_and_their_analogue_is():
     # Every training of every variant reaches the goal in its first 5 episodes: the analogue's difference
     # is 0 on every seed.
     analogue = cl.loc[[c for c in cl.index if "consecutive episodes" in c]]
-    assert len(analogue) == 4 and set(analogue.verdict) == {"no difference"}
+    assert len(analogue) == 4 and set(analogue.verdict) == {"equivalent"}
 
 
 # --- the measures ------------------------------------------------------------------------------------
@@ -219,13 +235,20 @@ def test_bootstrap_p_by_hand():
 
 
 def test_claims_table_marks_which_verdicts_survive_holm():
-    cl = claims.claims(_study(aqrr_gain=1.0), Options(n_resamples=200))
+    # 1,200 resamples: the smallest p is 2 / 1201, and 28 of them stay below 0.05 after Holm.
+    rules = verdicts.Rules(min_tail=1, resamples=1200, margins=MARGINS)
+    cl = claims.claims(_study(aqrr_gain=1.0), Options(n_resamples=200, rules=rules))
     tested = cl["p_value"].notna()
     np.testing.assert_allclose(cl.loc[tested, "holm_p"], paired.holm(cl.loc[tested, "p_value"]))
     rejecting = cl["verdict"].isin(claims.REJECTING) & tested
     assert set(cl.loc[~rejecting, "survives_holm"]) == {"n/a"}
-    # With 200 resamples the smallest p is 2 / 201; times the 28 claims with a p-value that is above 0.05.
-    assert int(tested.sum()) == 28 and set(cl.loc[rejecting, "survives_holm"]) == {"no"}
+    assert int(tested.sum()) == 28 and "yes" in set(cl.loc[rejecting, "survives_holm"])
+    # Too few resamples for the family: a p at its Holm threshold would rest on a handful of them.
+    with pytest.raises(ConfigError, match="too few for a family of 28 tests"):
+        claims.claims(
+            _study(aqrr_gain=1.0),
+            Options(n_resamples=200, rules=verdicts.Rules(margins=MARGINS, resamples=1000)),
+        )
 
 
 # --- greedy evaluation by detour ---------------------------------------------------------------------
@@ -315,3 +338,83 @@ def test_three_committed_numbers_match_the_committed_metrics():
     assert f"{t2.loc[('average_return', 'aqrr'), 'ours']:.3f}" == "15.610"
     assert f"{t3.loc[('average_steps', 'ddqn'), 'ours']:.3f}" == "54.553"
     assert f"{abl.loc[('fixed', 'prio_only'), 'average_reward_per_step']:.3f}" == "0.109"
+
+
+# --- equivalence and the two definitions of reward per step -----------------------------------------
+
+
+def test_tost_p_by_hand():
+    # Resamples -0.5, -0.25, 0, 0.25, 0.5 and a margin of 0.4: at or below -0.4 one of 5, at or above +0.4
+    # one of 5, so both one-sided p are (1 + 1) / 6 and the TOST p is 1/3; with a margin of 0.6 it is 1/6.
+    pair = paired.Paired(stats_estimate(0.0), np.array([-0.5, -0.25, 0.0, 0.25, 0.5]))
+    assert pair.tost_p(0.4) == pytest.approx(2 / 6) and pair.tost_p(0.6) == pytest.approx(1 / 6)
+    assert verdicts.equality(pair, 0.6, alpha=0.2) == "equivalent"
+    assert verdicts.equality(pair, 0.4, alpha=0.2) == "inconclusive"  # the CI holds 0: not "different"
+
+
+def stats_estimate(v):
+    from aqrr.study import stats
+
+    return stats.Estimate(v, -0.5, 0.5, 5)
+
+
+def _two_variants(target: list[tuple[float, int, bool]], base: list[tuple[float, int, bool]]):
+    """Per-training frames of two variants whose N seeds each end in the same last episodes."""
+    frames = []
+    for eps in (target, base):
+        rows = [
+            {"seed": s, "episode": e, "return": r, "steps": n, "success": ok}
+            for s in range(N)
+            for e, (r, n, ok) in enumerate(eps)
+        ]
+        ep = pd.DataFrame(rows)
+        ep["return"] += 0.001 * ep["seed"] * (1 if eps is target else -1)  # a little seed-to-seed spread
+        frames.append(trainings.per_training(ep, last=len(eps)))
+    return frames
+
+
+def test_a_hand_made_study_where_tost_says_equivalent_and_one_where_it_is_inconclusive():
+    # Both variants end in ten 100-step successes of return 10 (± a thousandth per seed): equal, shown.
+    same = [(10.0, 100, True)] * 10
+    a, b = _two_variants(same, same)
+    c = claims.compare(a["average_return"], {"ddqn": b["average_return"]}, True, OPT, "average_return")
+    assert c["verdict"] == "equivalent"
+    # Half the seeds a goal more, half a goal fewer: the mean difference is 0, its CI about ±5 in return,
+    # wider than the ±1 margin: nothing is shown.
+    y = _base()
+    x = y + _plus_minus(10.0)
+    c = claims.compare(x, {"ddqn": y}, True, OPT, "average_return")
+    assert c["verdict"] == "inconclusive"
+
+
+def test_the_two_reward_per_step_definitions_disagree_and_the_label_says_so():
+    # The target: five successes (return 20 over 100 steps) and five early collisions (-1 over 2 steps).
+    # Mean of per-episode ratios: (5 x 0.2 + 5 x -0.5) / 10 = -0.15; Σ return / Σ steps = 95 / 510 = 0.186.
+    # The baseline: ten episodes of return 10 over 100 steps, 0.1 both ways.
+    target = [(20.0, 100, True), (-1.0, 2, False)] * 5
+    a, b = _two_variants(target, [(10.0, 100, True)] * 10)
+    assert a["average_reward_per_step"].iloc[0] == pytest.approx(-0.15, abs=1e-3)
+    assert a["reward_per_step_pooled"].iloc[0] == pytest.approx(95 / 510, abs=1e-3)
+    claim = "x: AQRR-DDQN has the highest average reward per step"
+    ratios = claims._compare_row(
+        claim, a[claims.RPS], {"ddqn": b[claims.RPS]}, True, OPT, "AQRR-DDQN", claims.RPS
+    )
+    pooled = claims._compare_row(
+        claim, a[claims.RPS_POOLED], {"ddqn": b[claims.RPS_POOLED]}, True, OPT, "AQRR-DDQN", claims.RPS_POOLED
+    )
+    row = claims._both_ways(ratios, pooled, "as the mean of per-episode ratios", "as Σ return / Σ steps")
+    assert row["verdict"] == "contradicted"
+    assert (
+        row["label"]
+        == "contradicted (as the mean of per-episode ratios only; as Σ return / Σ steps: supported)"
+    )
+    assert "as Σ return / Σ steps: DDQN +0.087" in row["evidence"]  # 0.186 - 0.100
+
+
+def test_stability_rests_on_the_returns_of_successful_episodes():
+    # Returns 10, 12 on successes and -1 on one failure: the mixed std is large, the successes' is 1.
+    a, _ = _two_variants([(10.0, 100, True), (12.0, 100, True), (-1.0, 3, False)], [(10.0, 100, True)] * 3)
+    assert a["success_return_std"].iloc[0] == pytest.approx(1.0)
+    assert a["return_std"].iloc[0] > 5
+    one, _ = _two_variants([(10.0, 100, True), (-1.0, 3, False)], [(10.0, 100, True)] * 2)
+    assert one["success_return_std"].isna().all()  # fewer than two successes: no value

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from aqrr.study import stats
+from aqrr.study.verdicts import Rules
 
 
 @dataclass
@@ -17,7 +18,14 @@ class Options:
     """The bootstrap's seed."""
     random_maps_shown: int = 6
     """Held-out maps that the reproduction report's paths figure and recording show."""
+    rules: Rules = field(default_factory=Rules)
+    """How a test becomes a verdict (params.yaml's `verdicts`)."""
 
     @property
     def boot(self) -> dict:
         return {"n_resamples": self.n_resamples, "seed": self.seed}
+
+    @property
+    def test_boot(self) -> dict:
+        """The bootstrap of a test in a declared family: enough resamples for its p to carry Holm."""
+        return {"n_resamples": self.rules.resamples, "seed": self.seed}

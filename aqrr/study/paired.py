@@ -47,6 +47,19 @@ class Paired:
         """Two-sided percentile-bootstrap p-value of the null value ``null`` (NaN without an estimate)."""
         return bootstrap_p(self.dist, null) if self.ok else float("nan")
 
+    def p_one_sided(self, null: float, above: bool) -> float:
+        """One-sided percentile-bootstrap p of H0: θ ≤ null (``above``, the alternative θ > null) or of
+        H0: θ ≥ null (the alternative θ < null), (1 + k) / (1 + B) with k the resamples on H0's side."""
+        return one_sided_p(self.dist, null, above) if self.ok else float("nan")
+
+    def tost_p(self, margin: float) -> float:
+        """The TOST p of equivalence within ±``margin``: the larger of the two one-sided p-values of
+        H0: θ ≤ -margin and H0: θ ≥ +margin. Below α exactly when the (1 - 2α) percentile interval lies
+        inside (-margin, +margin)."""
+        if not self.ok or not margin > 0:
+            return float("nan")
+        return max(self.p_one_sided(-margin, True), self.p_one_sided(margin, False))
+
     def side(self, null: float = 0.0) -> int:
         """+1 where the CI lies above ``null``, -1 where below, 0 where it contains it (or is NaN)."""
         if not self.ok:
@@ -74,6 +87,17 @@ def bootstrap_p(dist: np.ndarray, null: float = 0.0) -> float:
     below = (1 + np.count_nonzero(d <= null)) / (1 + d.size)
     above = (1 + np.count_nonzero(d >= null)) / (1 + d.size)
     return float(min(1.0, 2 * min(below, above)))
+
+
+def one_sided_p(dist: np.ndarray, null: float, above: bool) -> float:
+    """(1 + k) / (1 + B): k the resamples at or below ``null`` where the alternative is θ > null
+    (``above``), at or above it where the alternative is θ < null."""
+    d = np.asarray(dist, dtype=float)
+    d = d[~np.isnan(d)]
+    if not d.size:
+        return float("nan")
+    k = np.count_nonzero(d <= null) if above else np.count_nonzero(d >= null)
+    return float((1 + k) / (1 + d.size))
 
 
 def pairs(x: pd.Series, y: pd.Series) -> tuple[np.ndarray, np.ndarray]:

@@ -6,6 +6,11 @@ its literal average steps look efficient; the measures here separate outcome fro
 
 - ``success_steps``: mean steps of the last episodes that reached the goal (NaN where none did), and
   ``successes``, how many did (``success`` in `summary.per_training` is their share);
+- ``reward_per_step_pooled``: the last episodes' total return over their total steps. The paper's reward per
+  step (``average_reward_per_step``) is the mean of per-episode ratios, where an early collision (-1 over 3
+  steps) weighs as much as a long episode; the ratio of sums weighs each step alike. The reports give both;
+- ``success_return_std``: the std of the returns of the last episodes that reached the goal (NaN with fewer
+  than two): stability without the mix of successes and failures, whose std falls as the success rate rises;
 - ``episodes_to_streak``: the testable analogue of the paper's "average time" (Formula 12, the time until
   the agent reaches the target): the number of episodes a training takes until it has reached the goal in
   `STREAK` consecutive episodes, the episode that completes the run counted. A training that never does is
@@ -38,8 +43,9 @@ def episodes_to_streak(success, streak: int = STREAK) -> tuple[int, bool]:
 
 
 def per_training(episodes: pd.DataFrame, last: int = 10, streak: int = STREAK) -> pd.DataFrame:
-    """`summary.per_training`'s columns, unchanged, and after them ``success_steps``, ``successes``,
-    ``episodes_to_streak`` and ``streak_censored`` (see the module's docstring). One row per seed."""
+    """`summary.per_training`'s columns, unchanged, and after them ``success_steps``,
+    ``reward_per_step_pooled``, ``success_return_std``, ``successes``, ``episodes_to_streak`` and
+    ``streak_censored`` (see the module's docstring). One row per seed."""
     base = summary.per_training(episodes, last)
     ep = episodes.sort_values(["seed", "episode"])
     tail = ep.groupby("seed", group_keys=False).tail(last)
@@ -50,6 +56,11 @@ def per_training(episodes: pd.DataFrame, last: int = 10, streak: int = STREAK) -
     extra = pd.DataFrame(
         {
             "success_steps": won.groupby("seed")["steps"].mean(),
+            "reward_per_step_pooled": tail.groupby("seed")["return"].sum()
+            / tail.groupby("seed")["steps"].sum().clip(lower=1),
+            "success_return_std": won.groupby("seed")["return"]
+            .std(ddof=0)
+            .where(won.groupby("seed")["return"].count() >= 2),
             "successes": tail.groupby("seed")["success"].sum().astype(int),
             "episodes_to_streak": pd.Series({k: v[0] for k, v in streaks.items()}, dtype=float),
             "streak_censored": pd.Series({k: v[1] for k, v in streaks.items()}, dtype=bool),

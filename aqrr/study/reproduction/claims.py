@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from aqrr.learning import variants
-from aqrr.study import paired, stats
+from aqrr.study import paired, stats, verdicts
 from aqrr.study.options import Options
 from aqrr.study.reproduction.tables import count_word, improvement, time_per_training, train_cache
 from aqrr.study.trainings import STREAK
@@ -23,29 +23,39 @@ VERDICTS = {
     "supported": "every paired 95% CI lies on the paper's side of no effect (for a claimed size, it also "
     "contains the paper's figure); for 'all reach the goal', every greedy success rate is 100% and every "
     "collision rate 0%",
-    "supported, larger effect": "a claimed size: our paired 95% CI lies above no effect and above the "
-    "paper's figure (ours larger)",
+    "direction reproduced, size not reproduced": "a claimed size: our paired 95% CI lies on the paper's side "
+    "of no effect but excludes the paper's figure (the evidence gives both sizes)",
     "partly supported": "a claim against several variants: some paired 95% CIs lie on the paper's side of "
     "no effect, the others contain it, none lies on the other side",
-    "no difference": "every paired 95% CI contains no effect (for a claimed size, it also excludes the "
-    "paper's figure)",
-    "inconclusive": "a claimed size: our paired 95% CI contains both no effect and the paper's figure",
-    "not supported": "a claimed size: our paired 95% CI lies above no effect but below the paper's figure "
-    "(ours smaller); or some greedy success rate is below 100% or collision rate above 0%",
+    "equivalent": "every paired 95% CI contains no effect and a TOST at the declared margin (params.yaml's "
+    "`verdicts`) places every difference within it: no effect, shown",
+    "inconclusive": "every paired 95% CI contains no effect but the TOST cannot place them all within the "
+    "margin (for a claimed size: the CI contains both no effect and the paper's figure): neither shown",
+    "not supported": "a claimed size: our paired 95% CI contains no effect and excludes the paper's figure; "
+    "or some greedy success rate is below 100% or collision rate above 0%",
     "contradicted": "some paired 95% CI lies on the other side of no effect",
     "not testable here": "the measurement cannot be made in this setup: the paper's per-training times (a "
     "variant's seeds train as one batch, so there is one wall-clock figure per variant and no time per "
     "training), or a comparison with fewer than two seeds where both variants have a value",
 }
-REJECTING = ("supported", "supported, larger effect", "not supported", "contradicted")
-"""The verdicts that rest on a CI excluding a value; the others reject nothing, so a multiplicity
+REJECTING = (
+    "supported",
+    "direction reproduced, size not reproduced",
+    "not supported",
+    "contradicted",
+    "equivalent",
+)
+"""The verdicts that rest on a test rejecting something; the others reject nothing, so a multiplicity
 correction cannot change them."""
 TIME_UNTESTABLE = (
     "a variant's seeds train together as one batch, so a training has no wall time of its own; the one "
     "batched wall-clock figure per variant cannot test the paper's per-training times"
 )
 """Why the time claims are not testable here, in one line."""
-COLUMNS = ["claim", "verdict", "evidence", "unpaired", "p_value", "holm_p", "survives_holm"]
+COLUMNS = ["claim", "verdict", "label", "evidence", "unpaired", "p_value", "holm_p", "survives_holm"]
+"""`verdict` is the category (a key of VERDICTS); `label` is what the report prints: the category and, where
+the verdict rests on one definition of a measure and the other definition gives another, both."""
+RPS, RPS_POOLED = "average_reward_per_step", "reward_per_step_pooled"
 
 # The paper's attributions of a gain to one of AQRR's components, each tested with the ablation variant
 # that has that component alone: (variant, per-training metric, higher is better, what the paper says).
@@ -53,26 +63,37 @@ COLUMNS = ["claim", "verdict", "evidence", "unpaired", "p_value", "holm_p", "sur
 # given beside them.
 PAPER_ATTRIBUTIONS = (
     ("prio_only", "success_steps", False, "reduces the average steps"),
-    ("redist_only", "return_std", False, "makes late training more stable"),
+    ("redist_only", "success_return_std", False, "makes late training more stable"),
 )
 PAPER_TIME_ATTRIBUTION = ("avg_only", "the averaged target (avg only)", "avg only")
 """The variant the paper credits with the shorter time, how the claim names it, and how its evidence does."""
 
 
-def _row(claim: str, verdict: str, evidence: str, unpaired: str = "", p: float = float("nan")) -> dict:
-    return {"claim": claim, "verdict": verdict, "evidence": evidence, "unpaired": unpaired, "p_value": p}
+def _row(
+    claim: str, verdict: str, evidence: str, unpaired: str = "", p: float = float("nan"), label: str = ""
+) -> dict:
+    return {
+        "claim": claim,
+        "verdict": verdict,
+        "label": label or verdict,
+        "evidence": evidence,
+        "unpaired": unpaired,
+        "p_value": p,
+    }
 
 
-def compare(target: pd.Series, others: dict[str, pd.Series], higher: bool, opt: Options) -> dict:
+def compare(target: pd.Series, others: dict[str, pd.Series], higher: bool, opt: Options, metric: str) -> dict:
     """Verdict, p-value and evidence of 'target beats every one of others' from paired differences over
-    seeds (target minus other; `higher` says which way is the paper's).
+    seeds (target minus other; `higher` says which way is the paper's), at ``metric``'s declared margin.
 
-    The p-value is the one the verdict rests on: for 'supported' (and for a verdict that rejects nothing)
-    the largest of the comparisons' p, since every one must hold (an intersection-union test); for
-    'contradicted' the smallest among the comparisons whose CI lies the other way, since one suffices.
+    The p-value is the one the verdict rests on: for 'supported' (and for 'inconclusive', which rejects
+    nothing) the largest of the comparisons' p, since every one must hold (an intersection-union test); for
+    'equivalent' the largest of their TOST p; for 'contradicted' the smallest among the comparisons whose CI
+    lies the other way, since one suffices.
     """
     sign = 1 if higher else -1
-    tests = {v: paired.difference(target, o, **opt.boot) for v, o in others.items()}
+    margin = opt.rules.margin(metric)
+    tests = {v: paired.difference(target, o, **opt.test_boot) for v, o in others.items()}
     sides = {v: sign * t.side(0.0) for v, t in tests.items()}
     ps = {v: t.p(0.0) for v, t in tests.items()}
     evidence = ", ".join(f"{variants.label(v)} {t.fmt()}" for v, t in tests.items())
@@ -85,19 +106,32 @@ def compare(target: pd.Series, others: dict[str, pd.Series], higher: bool, opt: 
         verdict, p = "not testable here", float("nan")
     elif any(x < 0 for x in sides.values()):
         verdict, p = "contradicted", min(ps[v] for v, x in sides.items() if x < 0)
+    elif all(x > 0 for x in sides.values()):
+        verdict, p = "supported", max(ps.values())
+    elif any(x > 0 for x in sides.values()):
+        verdict, p = "partly supported", max(ps.values())
     else:
-        n_for = sum(x > 0 for x in sides.values())
-        verdict = (
-            "supported" if n_for == len(sides) else ("no difference" if not n_for else "partly supported")
-        )
-        p = max(ps.values())
+        tost = max(t.tost_p(margin) for t in tests.values())
+        verdict, p = ("equivalent", tost) if tost < opt.rules.alpha else ("inconclusive", max(ps.values()))
     return {"verdict": verdict, "p_value": p, "evidence": evidence, "unpaired": unpaired}
 
 
-def _compare_row(claim: str, target, others, higher: bool, opt: Options, name: str, note: str = "") -> dict:
-    c = compare(target, others, higher, opt)
+def _compare_row(
+    claim: str, target, others, higher: bool, opt: Options, name: str, metric: str, note: str = ""
+) -> dict:
+    c = compare(target, others, higher, opt, metric)
     evidence = f"{note}paired difference, {name} minus: {c['evidence']}"
     return _row(claim, c["verdict"], evidence, c["unpaired"], c["p_value"])
+
+
+def _both_ways(row: dict, other: dict, what: str, other_what: str, evidence: bool = True) -> dict:
+    """``row``'s verdict rests on one definition of its measure; where ``other``'s (the other definition)
+    differs, the label says so (the verdict holds {what} only), and the evidence carries both."""
+    if other["verdict"] != row["verdict"]:
+        row["label"] = f"{row['verdict']} ({what} only; {other_what}: {other['verdict']})"
+    if evidence:
+        row["evidence"] += f"; {other_what}: {other['evidence'].split('minus: ', 1)[-1]}"
+    return row
 
 
 def claims(
@@ -113,12 +147,22 @@ def claims(
         out += _method_claims(study, cache, s, opt, evaluation, improvements)
     for s in study_scenarios():
         out += _attribution_claims(study, cache, s, opt)
-    df = pd.DataFrame(out, columns=COLUMNS[:5])
+    df = pd.DataFrame(out, columns=COLUMNS[:6])
+    opt.rules.check_family(int(df["p_value"].notna().sum()))
     df["holm_p"] = paired.holm(df["p_value"].to_numpy())
     rejects = df["verdict"].isin(REJECTING) & df["holm_p"].notna()
     survives = np.where(df["holm_p"] < paired.ALPHA, "yes", "no")
     df["survives_holm"] = np.where(rejects, survives, "n/a")
     return df[COLUMNS]
+
+
+def claims_markdown(cl: pd.DataFrame) -> str:
+    """The claims as the report prints them: the label as the verdict, p-values to two significant digits
+    (below 0.001) or four decimals."""
+    show = cl.drop(columns="verdict").rename(columns={"label": "verdict"})
+    for c in ("p_value", "holm_p"):
+        show[c] = show[c].map(verdicts.fmt_p)
+    return show.to_markdown(index=False)
 
 
 def _times(study, s: str, vs) -> str:
@@ -175,35 +219,57 @@ def _method_claims(study, cache, s: str, opt: Options, evaluation, improvements)
             False,
             opt,
             name,
+            "episodes_to_streak",
             _censored(cache, s, have),
         ),
     ]
+    claim = f"{s}: {name} has the fewest average steps{ref}"
     steps = _compare_row(
-        f"{s}: {name} has the fewest average steps{ref}",
+        claim,
         *vs("success_steps"),
         False,
         opt,
         name,
+        "success_steps",
         "steps of the last episodes that reached the goal; ",
+    )
+    literal = _compare_row(claim, *vs("average_steps"), False, opt, name, "success_steps")
+    steps = _both_ways(
+        steps, literal, "on the steps of successful episodes", "Formula 14 literal", evidence=False
     )
     steps["evidence"] += _literal_steps(cache, s, aq, others, opt)
     out.append(steps)
-    for metric, what in (
-        ("average_return", "the highest average return"),
-        ("average_reward_per_step", "the highest average reward per step"),
-    ):
-        out.append(_compare_row(f"{s}: {name} has {what}{ref}", *vs(metric), True, opt, name))
-    out += _improvement_claims(cache, improvements[improvements.scenario == s], s, opt)
     out.append(
         _compare_row(
-            f"{s}: {name} is the most stable late in training" + (" (Figs. 6/9)" if table else ""),
-            *vs("return_std"),
-            False,
+            f"{s}: {name} has the highest average return{ref}",
+            *vs("average_return"),
+            True,
             opt,
             name,
-            "per-training std of the return over the last episodes (successes and failures mixed); ",
+            "average_return",
         )
     )
+    claim = f"{s}: {name} has the highest average reward per step{ref}"
+    row = _compare_row(claim, *vs(RPS), True, opt, name, RPS)
+    pooled = _compare_row(claim, *vs(RPS_POOLED), True, opt, name, RPS_POOLED)
+    out.append(_both_ways(row, pooled, "as the mean of per-episode ratios", "as Σ return / Σ steps"))
+    out += _improvement_claims(cache, improvements[improvements.scenario == s], s, opt)
+    stable = _compare_row(
+        f"{s}: {name} is the most stable late in training" + (" (Figs. 6/9)" if table else ""),
+        *vs("success_return_std"),
+        False,
+        opt,
+        name,
+        "success_return_std",
+        "per-training std of the returns of the last episodes that reached the goal (a training with fewer "
+        "than two drops out); ",
+    )
+    mixed = compare(*vs("return_std"), False, opt, "return_std")
+    stable["evidence"] += (
+        f"; exploratory, the std of all last episodes' returns (successes and failures mixed, which falls as "
+        f"the success rate rises): {mixed['evidence']}"
+    )
+    out.append(stable)
     if evaluation is not None and len(evaluation):
         out.append(_greedy_claim(evaluation, s))
     return out
@@ -226,22 +292,33 @@ def _improvement_claims(cache, improvements: pd.DataFrame, s: str, opt: Options)
     """Each variant's improvement over the baseline: that there is one, and that it is the paper's size;
     both judged on the paired ratio of means over seeds."""
     base = variants.BASELINE
-    rps = "average_reward_per_step"
     out = []
+    rules = opt.rules
     for _, r in improvements.iterrows():
         if np.isnan(r.ours_pct) or (s, r.variant) not in cache or (s, base) not in cache:
             continue
-        pair = paired.ratio_pct(cache[(s, r.variant)][rps], cache[(s, base)][rps], **opt.boot)
+        pair = paired.ratio_pct(cache[(s, r.variant)][RPS], cache[(s, base)][RPS], **opt.test_boot)
+        pooled = paired.ratio_pct(
+            cache[(s, r.variant)][RPS_POOLED], cache[(s, base)][RPS_POOLED], **opt.test_boot
+        )
         unpaired = f"unpaired {r.ours_pct:.2f}% [{r.ci_low:.2f}, {r.ci_high:.2f}]"
         name = variants.label(r.variant)
-        direction = {1: "supported", 0: "no difference", -1: "contradicted"}[pair.side(0.0)]
+        verdict = verdicts.direction(pair, 1, rules.margin("pct"), rules.alpha)
+        other = verdicts.direction(pooled, 1, rules.margin("pct"), rules.alpha)
+        p = pair.tost_p(rules.margin("pct")) if verdict == "equivalent" else pair.p(0.0)
+        label = (
+            verdict
+            if other == verdict
+            else f"{verdict} (as the mean of per-episode ratios only; as Σ return / Σ steps: {other})"
+        )
         out.append(
             _row(
                 f"{s}: {name} improves reward per step over {variants.label(base)}",
-                direction if pair.ok else "not testable here",
-                f"paired {pair.fmt(2, '%')}",
+                verdict,
+                f"paired {pair.fmt(2, '%')}; as Σ return / Σ steps {pooled.fmt(2, '%')}",
                 unpaired,
-                pair.p(0.0),
+                p,
+                label,
             )
         )
         if not np.isnan(r.paper_pct):  # the paper states a figure for this scenario and variant
@@ -260,9 +337,9 @@ def size_verdict(pair: paired.Paired, figure: float) -> tuple[str, float]:
         return "contradicted", p0
     if pair.est.contains(figure):
         return ("supported" if side0 > 0 else "inconclusive"), p0
-    if figure < pair.est.low:
-        return "supported, larger effect", max(p0, pf)
-    return ("not supported", max(p0, pf)) if side0 > 0 else ("no difference", p0)
+    if side0 > 0:
+        return "direction reproduced, size not reproduced", max(p0, pf)
+    return "not supported", pf
 
 
 def _size_claim(s: str, name: str, r, pair: paired.Paired, unpaired: str) -> dict:
@@ -271,6 +348,9 @@ def _size_claim(s: str, name: str, r, pair: paired.Paired, unpaired: str) -> dic
     where = "inside" if e.contains(r.paper_pct) else ("below" if r.paper_pct < e.low else "above")
     tables_where = "inside" if e.contains(r.paper_pct_from_tables) else "outside"
     unpaired_where = "inside" if r.ci_low <= r.paper_pct <= r.ci_high else "outside"
+    label = verdict
+    if verdict == "direction reproduced, size not reproduced":
+        label += f" (paper {r.paper_pct:.2f}%, ours {pair.fmt(1, '%')})"
     return _row(
         f"{s}: {name} improves it by about {r.paper_pct:.2f}% (the paper's figure)",
         verdict,
@@ -279,6 +359,7 @@ def _size_claim(s: str, name: str, r, pair: paired.Paired, unpaired: str) -> dic
         + f"; its Tables 2/3 give {r.paper_pct_from_tables:.2f}%, {tables_where} it",
         f"{unpaired}, the paper's figure {unpaired_where} it",
         p,
+        label,
     )
 
 
@@ -307,6 +388,7 @@ def _attribution_claims(study, cache, s: str, opt: Options) -> list[dict]:
                 False,
                 opt,
                 evidenced,
+                "episodes_to_streak",
                 _censored(cache, s, (v, base)),
             )
         )
@@ -320,7 +402,12 @@ def _attribution_claims(study, cache, s: str, opt: Options) -> list[dict]:
             higher,
             opt,
             variants.label(v),
-            "steps of the last episodes that reached the goal; " if metric == "success_steps" else "",
+            metric,
+            {
+                "success_steps": "steps of the last episodes that reached the goal; ",
+                "success_return_std": "per-training std of the returns of the last episodes that reached "
+                "the goal (a training with fewer than two drops out); ",
+            }.get(metric, ""),
         )
         if metric == "success_steps":
             row["evidence"] += _literal_steps(cache, s, v, (base,), opt)

@@ -191,7 +191,7 @@ def write_reproduction_report(
     md["by_detour"] = w.table("greedy_by_detour", by_detour) if len(by_detour) else ""
     md["by_detour_paired"] = w.table("greedy_by_detour_paired", detour_diffs) if len(detour_diffs) else ""
     cl = claims.claims(study, opt, ev, imp)
-    md["claims"] = w.table("claims", cl, tables.to_markdown(cl, digits=4))  # p-values need the 4th digit
+    md["claims"] = w.table("claims", cl, claims.claims_markdown(cl))
     figs = _figures(study, opt, w)
     evaluated = {key: run for key, run in study.items() if run.eval is not None}
     greedy = (
@@ -308,6 +308,9 @@ def _readme_values(study, opt: Options, *, md, figs, cl, tm, html, paper, gist) 
         "streak": STREAK,
         "detour_edges": difficulty.bin_labels(),
         "verdicts_counted": {v: counts.get(v, 0) for v in claims.VERDICTS},
+        "rules": opt.rules,
+        "family": int(cl["p_value"].notna().sum()),
+        "tail": opt.rules.tail_at_threshold(int(cl["p_value"].notna().sum())),
         "claim_count": len(cl),
         "baseline": variants.label(variants.BASELINE),
         "method": variants.method(),

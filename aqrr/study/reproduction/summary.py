@@ -113,7 +113,7 @@ def _ablation(abl: pd.DataFrame) -> list[str]:
             groups[_side(e.low, e.high, 0.0)].append(
                 f"{variants.label(v)} {paired.Paired(e).fmt()}, P(better) {pb}, {where} 1/2"
             )
-        names = {1: f"higher than {base}", 0: f"no difference from {base}", -1: f"lower than {base}"}
+        names = {1: f"higher than {base}", 0: f"not distinguishable from {base}", -1: f"lower than {base}"}
         said = "; ".join(f"{names[k]}: " + "; ".join(g) for k, g in groups.items() if g)
         lines.append(
             f"- {s}, ablation: the best single switch by mean reward per step is {variants.label(best)}, "
@@ -163,7 +163,9 @@ def by_category(cl: pd.DataFrame) -> list[str]:
     for v in claims.VERDICTS:
         hit = cl[cl.verdict == v]
         if len(hit):
-            lines.append(f"- **{v}** ({len(hit)}): " + "; ".join(hit["claim"]) + ".")
+            pairs = zip(hit["claim"], hit["label"], strict=True)
+            named = [c if lb == v else f"{c} [{lb}]" for c, lb in pairs]
+            lines.append(f"- **{v}** ({len(hit)}): " + "; ".join(named) + ".")
     return lines
 
 
@@ -178,5 +180,5 @@ def holm_note(cl: pd.DataFrame) -> str:
         f"(family-wise {paired.ALPHA:.0%})"
     )
     if len(lost):
-        text += "; these do not: " + "; ".join(f"{r.claim} ({r.verdict})" for r in lost.itertuples())
+        text += "; these do not: " + "; ".join(f"{r.claim} ({r.label})" for r in lost.itertuples())
     return text + "."

@@ -47,9 +47,11 @@ TABLE_METRICS = (
     "success_steps",
     "success_rate",
     "average_reward_per_step",
+    "reward_per_step_pooled",
 )
 """The rows of our Tables 2 and 3: the paper's four and, beside them, the time analogue with its censored
-count, the steps of successful episodes and the success rate (the paper has no figure of these)."""
+count, the steps of successful episodes, the success rate and reward per step as a ratio of sums (the paper
+has no figure of these)."""
 COLUMN = {"success_rate": "success"}
 """A table metric's column in the per-training frame, where the two names differ."""
 METRIC_LABELS = {
@@ -59,8 +61,11 @@ METRIC_LABELS = {
     "average_steps": "average steps (all last episodes, Formula 14)",
     "success_steps": "average steps (last episodes that reached the goal)",
     "success_rate": "success rate (last episodes)",
-    "average_reward_per_step": "average reward per step",
+    "average_reward_per_step": "average reward per step (mean of per-episode ratios, Formula 15)",
+    "reward_per_step_pooled": "reward per step (Σ return / Σ steps of the same episodes)",
 }
+POOLED_RPS = "reward_per_step_pooled"
+"""Reward per step as Σ return / Σ steps (`aqrr.study.trainings`), beside the paper's mean of ratios."""
 POOLED = "both"
 """The scenario column of the ablation rows pooled over every scenario."""
 
@@ -226,11 +231,12 @@ def improvement(study, opt: Options, paper: pd.DataFrame | None = None) -> pd.Da
                 continue
             cur = cache.get((s, v))
             if base is None or cur is None:
-                est, pair = stats.NAN, paired.NAN
+                est, pair, pooled = stats.NAN, paired.NAN, paired.NAN
             else:
                 r = stats.ratio_ci(cur[rps], base[rps], **opt.boot)
                 est = stats.Estimate(100 * (r.value - 1), 100 * (r.low - 1), 100 * (r.high - 1), r.n)
-                pair = paired.ratio_pct(cur[rps], base[rps], **opt.boot)
+                pair = paired.ratio_pct(cur[rps], base[rps], **opt.test_boot)
+                pooled = paired.ratio_pct(cur[POOLED_RPS], base[POOLED_RPS], **opt.boot)
             from_tables = _paper(paper, s, rps, v) / _paper(paper, s, rps, variants.BASELINE)
             rows.append(
                 {
@@ -246,6 +252,9 @@ def improvement(study, opt: Options, paper: pd.DataFrame | None = None) -> pd.Da
                     "paired_ci_high": pair.est.high,
                     "paired_n": pair.est.n,
                     "paired_p": pair.p(0.0),
+                    "paired_pct_pooled": pooled.est.value,
+                    "paired_pooled_low": pooled.est.low,
+                    "paired_pooled_high": pooled.est.high,
                 }
             )
     return pd.DataFrame(rows)
@@ -275,7 +284,7 @@ def ablation(study, opt: Options) -> pd.DataFrame:
             if s != POOLED:
                 pt = cache[(s, v)]
                 row["average_time_s"] = time_per_training(study[(s, v)])
-                for m in ("average_return", "average_steps", rps):
+                for m in ("average_return", "average_steps", rps, POOLED_RPS):
                     row[m] = stats.mean_ci(pt[m], **opt.boot)
             # Pooled over the scenarios the IQM would mix scales (reward per step is higher on random
             # maps); P(better than the baseline) is computed per scenario and averaged, so it pools fairly.
@@ -307,9 +316,10 @@ def ablation_markdown(abl: pd.DataFrame) -> str:
 def _ablation_additions(cache, s: str, v: str, opt: Options) -> dict:
     """The ablation's columns beside the paper's measures, for one (scenario, variant)."""
     pt, base, rps = cache[(s, v)], variants.BASELINE, "average_reward_per_step"
-    pair = paired.NAN
+    pair = pooled = paired.NAN
     if v != base and (s, base) in cache:
         pair = paired.difference(pt[rps], cache[(s, base)][rps], **opt.boot)
+        pooled = paired.difference(pt[POOLED_RPS], cache[(s, base)][POOLED_RPS], **opt.boot)
     return {
         "success_rate": mean_with_count(pt["success"], opt),
         "success_steps": mean_with_count(pt["success_steps"], opt),
@@ -318,6 +328,7 @@ def _ablation_additions(cache, s: str, v: str, opt: Options) -> dict:
         "streak_censored": int(pt["streak_censored"].sum()),
         paired_column(): pair.est,
         f"{paired_column()}_p": pair.p(0.0),
+        f"{paired_column()}_pooled": pooled.est,
     }
 
 

@@ -21,12 +21,14 @@ from aqrr.learning import variants
 from aqrr.learning.rundir import SWEEP_MARKER, RunDir
 from aqrr.study import paired, stats
 from aqrr.study.options import Options
+from aqrr.study.reproduction.difficulty import map_detours
 from aqrr.study.sensitivity.questions import QUESTIONS, Arm, Question, cell_of
 from aqrr.study.trainings import per_training
 
 MARKER = SWEEP_MARKER
 METRICS = {
     "average_reward_per_step": "reward per step",
+    "reward_per_step_pooled": "reward per step (Σ return / Σ steps)",
     "success": "success rate",
     "success_steps": "steps (episodes that reached the goal)",
     "average_return": "return",
@@ -48,6 +50,8 @@ class Sensitivity:
     opt: Options = field(default_factory=Options)
     eval_maps: int = 0
     """Held-out maps each training of a map-drawing scenario was evaluated on."""
+    detours: dict[str, np.ndarray] = field(default_factory=dict)
+    """By map-drawing scenario: its held-out maps' detour (shortest path / straight line)."""
 
     def frame(self, q: Question, arm: Arm, scenario: str) -> pd.DataFrame:
         return self.cells[cell_of(q, arm, scenario)]
@@ -67,7 +71,7 @@ class Sensitivity:
         for q in QUESTIONS.values():
             if scenario in q.scenarios:
                 for a in q.arms:
-                    if a.variant == variant and not a.set and a.budget == 1:
+                    if a.variant == variant and not a.set and a.budget == 1 and a.on(scenario):
                         return self.frame(q, a, scenario)
         raise KeyError(f"no reference cell of {variant} on {scenario}")
 
@@ -83,12 +87,12 @@ def per_training_greedy(eval_table: pd.DataFrame) -> pd.DataFrame:
     )
 
 
-def load_cell(path: Path, last: int) -> tuple[pd.DataFrame, dict, int]:
-    """(per-training frame, timing, evaluation maps per training) of one finished cell."""
+def load_cell(path: Path, last: int) -> tuple[pd.DataFrame, dict, int, pd.DataFrame | None]:
+    """(per-training frame, timing, evaluation maps per training, evaluation table) of one finished cell."""
     d = RunDir(path)
     if not (path / MARKER).is_file():
         raise FileNotFoundError(f"no finished cell at {path} (no {MARKER}); run `make sensitivity`")
-    frame, maps = per_training(d.read_episodes(), last), 0
+    frame, maps, table = per_training(d.read_episodes(), last), 0, None
     if d.has_eval():
         table = d.read_eval()[0]
         frame = frame.join(per_training_greedy(table))
@@ -100,7 +104,7 @@ def load_cell(path: Path, last: int) -> tuple[pd.DataFrame, dict, int]:
         "started": float(m.get("started_at", np.nan)),
         "finished": float(m.get("finished_at", np.nan)),
     }
-    return frame, timing, maps
+    return frame, timing, maps, table
 
 
 def load(runs: str | Path, opt: Options) -> Sensitivity:
@@ -110,10 +114,14 @@ def load(runs: str | Path, opt: Options) -> Sensitivity:
     for q in QUESTIONS.values():
         for a in q.arms:
             for s in q.scenarios:
+                if not a.on(s):
+                    continue
                 key = cell_of(q, a, s)
                 if key not in out.cells:
-                    out.cells[key], out.times[key], maps = load_cell(runs.joinpath(*key), opt.last)
+                    out.cells[key], out.times[key], maps, table = load_cell(runs.joinpath(*key), opt.last)
                     out.eval_maps = max(out.eval_maps, maps)
+                    if maps > 1 and s not in out.detours:
+                        out.detours[s] = map_detours(s, table).to_numpy()
     return out
 
 
@@ -122,8 +130,10 @@ def load(runs: str | Path, opt: Options) -> Sensitivity:
 
 def baseline_of(sens: Sensitivity, q: Question, arm: Arm, scenario: str) -> pd.Series:
     """What an arm is compared with: DDQN at the same swept value where the question trains DDQN there
-    (the horizon's γ, the budget, the shaping weight), else DDQN at the study's protocol."""
-    same = [a for a in q.arms if a.variant == variants.BASELINE and a.level == arm.level]
+    (the horizon's γ, the budget, the shaping weight, the averaging's C), else the question's own DDQN at
+    the protocol on that scenario (the blocked question's, at its seeds), else the reference DDQN."""
+    mine = [a for a in q.arms if a.variant == variants.BASELINE and a.on(scenario)]
+    same = [a for a in mine if a.level == arm.level] or [a for a in mine if not a.set and a.budget == 1]
     f = sens.frame(q, same[0], scenario) if same else sens.reference(scenario, variants.BASELINE)
     return f[q.metric]
 
@@ -133,7 +143,7 @@ def table(sens: Sensitivity, q: Question) -> pd.DataFrame:
     the question's measure against DDQN (`baseline_of`) on the same scenario and seeds."""
     rows = []
     for s in q.scenarios:
-        for a in q.arms:
+        for a in (a for a in q.arms if a.on(s)):
             base = baseline_of(sens, q, a, s)
             f = sens.frame(q, a, s)
             row = {"scenario": s, "series": a.series, "level": a.level, "cell": "/".join(cell_of(q, a, s))}
@@ -191,7 +201,9 @@ def figure(sens: Sensitivity, q: Question):
             ax.axhline(est.value, color=colour, lw=1, ls="--", label=f"{variants.label(name)} (protocol)")
             ax.axhspan(est.low, est.high, color=colour, alpha=0.12, lw=0)
         for i, name in enumerate(series):
-            arms = [a for a in q.arms if a.series == name]
+            arms = [a for a in q.arms if a.series == name and a.on(s)]
+            if not arms:
+                continue
             x = [levels.index(a.level) + 0.12 * (i - (len(series) - 1) / 2) for a in arms]
             ests = [stats.mean_ci(sens.frame(q, a, s)[q.metric], **sens.opt.boot) for a in arms]
             y = np.array([e.value for e in ests])

@@ -39,6 +39,11 @@ class Arm:
     """Config fields over the variant's preset (and over params.yaml's `config`)."""
     budget: int = 1
     """Episodes as a multiple of the study's; the ε schedule stretches in proportion."""
+    only: tuple[str, ...] = ()
+    """The question's scenarios this arm trains on (empty: all of them)."""
+
+    def on(self, scenario: str) -> bool:
+        return not self.only or scenario in self.only
 
     @property
     def slug(self) -> str:
@@ -60,6 +65,11 @@ class Question:
     """Which of params.yaml's `sensitivity` sizes gives its seed count."""
     metric: str = "average_reward_per_step"
     """The per-training measure its figure and answer rest on."""
+    tested: tuple[str, ...] = ()
+    """The scenarios its primary test is made on (empty: all of its scenarios)."""
+    claim: str = "direction"
+    """What its explanation predicts of its primary test: a sign ('direction') or equality ('equality')
+    (`aqrr.study.verdicts`)."""
 
 
 def _value(v) -> str:
@@ -71,6 +81,19 @@ def _ref(series: str, level: str, variant: str) -> Arm:
 
 
 GAMMAS = (0.6, 0.75, 0.84, 0.9, 0.95)
+MATCHED_GAMMAS = (0.6, 0.84, 0.9)
+"""The consistency question's discounts: the paper's, and the two at which DDQN comes closest to
+redistribution in the horizon question (the horizon DDQN needs)."""
+CONSISTENCY_TARGETS = (
+    ("paper target", "redist_only", {}),
+    ("consistent target", "redist_only", {"redistribution": "consistent"}),
+    ("mixed target β = 0.5", "redist_only", {"redistribution": "mixed", "beta": 0.5}),
+    ("n-step, n = 3 (MS-DDQN)", "ms_ddqn", {}),
+    ("n-step, n = 10", "ms_ddqn", {"n_step": 10}),
+)
+"""(series, variant, fields): the targets the consistency question compares at every discount."""
+BLOCKED_AGAINST = ("ddqn", "aqrr")
+"""The variants the blocked question also trains on random maps at its seed count, to pair with."""
 HEADLINE = (("ddqn", "DDQN"), ("redist_only", "redistribution only"), ("aqrr", "AQRR-DDQN"))
 """The series of the questions that ask whether AQRR's lead over DDQN moves: the baseline, the part that
 carries the gain, the whole."""
@@ -88,21 +111,17 @@ QUESTIONS: dict[str, Question] = {
                 for v, label in (("ddqn", "DDQN"), ("redist_only", "redistribution only"))
                 for g in GAMMAS
             ),
+            claim="equality",
         ),
         Question(
             "consistency",
             "Consistency: does the double counting help?",
             "The double counting helps: the paper's target, which counts the future twice (r′ and "
-            "γQ̂(s′)), beats a consistent Monte-Carlo target",
-            (
-                _ref("redistribution", "paper", "redist_only"),
-                Arm("redistribution", "consistent", "redist_only", {"redistribution": "consistent"}),
-                Arm(
-                    "redistribution", "mixed β = 0.5", "redist_only", {"redistribution": "mixed", "beta": 0.5}
-                ),
-                _ref("n-step (MS-DDQN)", "n = 3", "ms_ddqn"),
-                Arm("n-step (MS-DDQN)", "n = 10", "ms_ddqn", {"n_step": 10}),
-                Arm("n-step (MS-DDQN)", "n = 30", "ms_ddqn", {"n_step": 30}),
+            "γQ̂(s′)), beats a consistent Monte-Carlo target, each at its own best discount",
+            tuple(
+                Arm(label, f"γ = {g}", v, ({} if g == 0.6 else {"gamma": g}) | fields)
+                for label, v, fields in CONSISTENCY_TARGETS
+                for g in MATCHED_GAMMAS
             ),
         ),
         Question(
@@ -128,6 +147,7 @@ QUESTIONS: dict[str, Question] = {
                 _ref("averaging", "K = 5, C = 100", "avg_only"),
                 Arm("averaging", "K = 10", "avg_only", {"avg_k": 10}),
                 Arm("averaging", "C = 25", "avg_only", {"target_sync": 25}),
+                Arm("DDQN", "C = 25", "ddqn", {"target_sync": 25}),
                 Arm("averaging", "C = 400", "avg_only", {"target_sync": 400}),
                 Arm("averaging", "snapshot every C/K = 20", "avg_only", {"snapshot_every": 20}),
             ),
@@ -150,8 +170,15 @@ QUESTIONS: dict[str, Question] = {
             "Scenario: maps where the straight line is blocked",
             "The random maps barely block the straight line, so they test reactive avoidance: on maps that "
             "force a detour AQRR's lead over DDQN grows",
-            tuple(Arm("blocked maps", variants.label(v), v) for v in variants.study_variants()),
-            scenarios=("blocked",),
+            (
+                *(
+                    Arm("blocked maps", variants.label(v), v, only=("blocked",))
+                    for v in variants.study_variants()
+                ),
+                *(Arm("random maps", variants.label(v), v, only=("random",)) for v in BLOCKED_AGAINST),
+            ),
+            scenarios=("blocked", "random"),
+            tested=("blocked",),
             seeds="blocked_seeds",
         ),
         Question(
@@ -185,6 +212,11 @@ QUESTIONS: dict[str, Question] = {
 }
 
 
+def primary_scenarios(q: Question) -> tuple[str, ...]:
+    """The scenarios of a question's primary tests: one test each, in the declared family."""
+    return q.tested or q.scenarios
+
+
 def sweeps() -> tuple[str, ...]:
     """The sweeps of the pipeline, one DVC stage each: the reference arms, then each question's own."""
     return (REFERENCE, *QUESTIONS)
@@ -195,10 +227,27 @@ def is_reference(q: Question, arm: Arm) -> bool:
     return not arm.set and arm.budget == 1 and q.seeds == "seeds" and set(q.scenarios) <= set(SCENARIOS)
 
 
+def _training(q: Question, arm: Arm, scenario: str) -> tuple:
+    return (
+        arm.variant,
+        tuple(sorted((k, _value(v)) for k, v in arm.set.items())),
+        arm.budget,
+        q.seeds,
+        scenario,
+    )
+
+
 def cell_of(q: Question, arm: Arm, scenario: str) -> tuple[str, str]:
-    """(sweep, cell name) of an arm on a scenario: its directory is runs/sensitivity/<sweep>/<name>/."""
+    """(sweep, cell name) of an arm on a scenario: its directory is runs/sensitivity/<sweep>/<name>/. A
+    training two questions declare (the same variant, fields, budget, seeds and scenario) is trained once,
+    in the sweep of the first question that declares it."""
     if is_reference(q, arm):
         return REFERENCE, f"{scenario}-{arm.variant}"
+    key = _training(q, arm, scenario)
+    for first in QUESTIONS.values():
+        for a in first.arms:
+            if a.on(scenario) and scenario in first.scenarios and _training(first, a, scenario) == key:
+                return first.name, f"{scenario}-{a.slug}"
     return q.name, f"{scenario}-{arm.slug}"
 
 
@@ -229,6 +278,8 @@ def spec(sweep: str, params: dict) -> dict:
     for q in QUESTIONS.values():
         for arm in q.arms:
             for s in q.scenarios:
+                if not arm.on(s):
+                    continue
                 where, name = cell_of(q, arm, s)
                 if where != sweep or name in cells:
                     continue

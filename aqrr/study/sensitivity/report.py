@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from aqrr.learning import variants
-from aqrr.study import paired
+from aqrr.study import paired, verdicts
 from aqrr.study.options import Options
 from aqrr.study.sensitivity import answers, cells
-from aqrr.study.sensitivity.questions import QUESTIONS, REFERENCE, sweeps
+from aqrr.study.sensitivity.questions import QUESTIONS, REFERENCE, primary_scenarios, sweeps
 from aqrr.study.templating import render_template
 
 TEMPLATE = "data/sensitivity.md.j2"
@@ -23,25 +23,29 @@ FOLDER = "sensitivity"
 """reports/<FOLDER>/ holds the tables and figures; reports/<FOLDER>.md is the report."""
 
 
-def _holm(tests: dict) -> dict[tuple[str, str], bool]:
-    """Whether each (question, scenario) test excludes 0 after a Holm correction over all of them."""
-    keys = list(tests)
-    adjusted = paired.holm([tests[k].p(0.0) for k in keys])
-    return {k: bool(a < paired.ALPHA) for k, a in zip(keys, adjusted, strict=True)}
+def _holm(found: dict[str, answers.Answer]) -> dict[tuple[str, str], float]:
+    """Each primary test's Holm-adjusted p over the whole declared family."""
+    keys = [(name, s) for name, a in found.items() for s in a.p_values]
+    adjusted = paired.holm([found[n].p_values[s] for n, s in keys])
+    return dict(zip(keys, adjusted, strict=True))
 
 
-def _closing_rows(found: dict[str, answers.Answer], survive: dict) -> list[dict]:
+def _closing_rows(found: dict[str, answers.Answer], holm: dict, alpha: float) -> list[dict]:
     rows = []
     for name, a in found.items():
         q = QUESTIONS[name]
-        marked = []
-        for s in q.scenarios:
-            held = survive.get((name, s)) or a.verdicts[s] in ("no difference", "not testable here")
-            marked.append(f"{a.verdicts[s]} ({s}{'' if held else ', not after Holm'})")
-        evidence = "; ".join(f"{s}: {a.pairs[s].fmt(4)}" for s in q.scenarios)
+        marked, ps = [], []
+        for s in primary_scenarios(q):
+            v, h = a.verdicts[s], holm[(name, s)]
+            rejects = v in ("supported", "contradicted", "equivalent", "different")
+            note = ", not after Holm" if rejects and not h < alpha else ""
+            flip = f"; on Σ/Σ: {a.flips[s]}" if s in a.flips else ""
+            marked.append(f"{v} ({s}{note}{flip})")
+            ps.append(f"{s}: {verdicts.fmt_p(a.p_values[s])} / {verdicts.fmt_p(h)}")
+        evidence = "; ".join(f"{s}: {a.evidence[s].split(': ', 1)[1]}" for s in primary_scenarios(q))
         rows.append(
-            {"question": name, "explanation": q.explanation, "test": a.test}
-            | {"evidence": evidence, "verdicts": "; ".join(marked)}
+            {"question": name, "explanation": q.explanation, "test": a.test, "claim": q.claim}
+            | {"evidence": evidence, "verdicts": "; ".join(marked), "p": "; ".join(ps)}
         )
     return rows
 
@@ -87,8 +91,10 @@ def write_sensitivity_report(
     (folder / "tables").mkdir(parents=True, exist_ok=True)
     (folder / "figures").mkdir(parents=True, exist_ok=True)
     sens = cells.load(runs, opt)
+    family = sum(len(primary_scenarios(q)) for q in QUESTIONS.values())
+    opt.rules.check_family(family)
     found = {name: answer(sens) for name, answer in answers.ANSWERS.items()}
-    sections, tests = [], {}
+    sections = []
     for name, q in QUESTIONS.items():
         df = cells.table(sens, q)
         df.to_csv(folder / "tables" / f"{name}.csv", index=False)
@@ -98,7 +104,6 @@ def write_sensitivity_report(
         fig.savefig(folder / "figures" / f"{name}.png", dpi=110)
         plt.close(fig)
         a = found[name]
-        tests |= {(name, s): a.pairs[s] for s in q.scenarios}
         sections.append(
             {
                 "name": name,
@@ -108,19 +113,25 @@ def write_sensitivity_report(
                 "figure": f"{FOLDER}/figures/{name}.png",
                 "table": md,
                 "answer": a.text,
+                "extra": a.extra,
             }
         )
-    survive = _holm(tests)
+    holm = _holm(found)
+    rules = opt.rules
     values = {
         "sections": sections,
-        "closing": _closing_rows(found, survive),
+        "closing": _closing_rows(found, holm, rules.alpha),
         "sizes": _sizes(sens),
         "last": opt.last,
         "n_resamples": opt.n_resamples,
         "baseline": variants.label(variants.BASELINE),
         "method": variants.label(variants.method()),
-        "tests": len(tests),
-        "survivors": sum(survive.values()),
+        "tests": family,
+        "survivors": sum(1 for h in holm.values() if h < rules.alpha),
+        "rules": rules,
+        "tail": rules.tail_at_threshold(family),
+        "margins": rules.margins,
+        "flips": sum(len(a.flips) for a in found.values()),
         "elapsed": f"{time.time() - started:.0f}",
     }
     path = out / f"{FOLDER}.md"
