@@ -164,7 +164,7 @@ def by_category(cl: pd.DataFrame) -> list[str]:
         hit = cl[cl.verdict == v]
         if len(hit):
             pairs = zip(hit["claim"], hit["label"], strict=True)
-            named = [c if lb == v else f"{c} [{lb}]" for c, lb in pairs]
+            named = [c if lb == v else f"{c} {lb.removeprefix(v).strip()}" for c, lb in pairs]
             lines.append(f"- **{v}** ({len(hit)}): " + "; ".join(named) + ".")
     return lines
 
@@ -175,8 +175,8 @@ def holm_note(cl: pd.DataFrame) -> str:
     rejecting = cl[cl["survives_holm"] != "n/a"]
     lost = rejecting[rejecting["survives_holm"] == "no"]
     text = (
-        f"Multiplicity: {tested} claims have a p-value; of the {len(rejecting)} verdicts that rest on a CI "
-        f"excluding a value, {len(rejecting) - len(lost)} survive a Holm correction over those {tested} "
+        f"Multiplicity: {tested} claims have a p-value; of the {len(rejecting)} verdicts that rest on a test "
+        f"rejecting something, {len(rejecting) - len(lost)} survive a Holm correction over those {tested} "
         f"(family-wise {paired.ALPHA:.0%})"
     )
     if len(lost):
