@@ -58,7 +58,7 @@ verdicts:
                                     # sixth of redistribution's gain over it: smaller changes move no ranking in Tables 2/3
     reward_per_step_pooled: 0.01    # the same size for the ratio of sums (the two share a scale)
     average_return: 1.0             # a tenth of DDQN's return on the fixed map; one goal reward (+10) in ten episodes
-    success: 0.05                   # five points of success rate: one more success in twenty episodes
+    success: 0.05                   # five points of success rate: one success more in every other training's last ten
     success_steps: 2.0              # two steps, 2-3% of a successful episode's 60-90 steps
     episodes_to_streak: 5.0         # five episodes, 5% of a training's 100
     return_std: 0.5                 # half a unit of return's spread over the last ten episodes

@@ -418,3 +418,17 @@ def test_stability_rests_on_the_returns_of_successful_episodes():
     assert a["return_std"].iloc[0] > 5
     one, _ = _two_variants([(10.0, 100, True), (-1.0, 3, False)], [(10.0, 100, True)] * 2)
     assert one["success_return_std"].isna().all()  # fewer than two successes: no value
+
+
+def test_bad_verdict_rules_are_one_line_naming_the_field():
+    with pytest.raises(ConfigError, match=r"verdicts.alpha must be in \(0, 0.5\), got 0.7"):
+        verdicts.Rules.from_params({"alpha": 0.7})
+    with pytest.raises(ConfigError, match=r"verdicts.margins.success must be > 0, got -0.1"):
+        verdicts.Rules.from_params({"margins": {"success": -0.1}})
+    with pytest.raises(ConfigError, match="no equivalence margin declared for 'steps'"):
+        verdicts.Rules.from_params({"margins": {"success": 0.1}}).margin("steps")
+    rules = verdicts.Rules.from_params_file(REPO / "params.yaml")
+    # The declared family sizes fit the declared resamples: 100 in the tail at each Holm threshold.
+    rules.check_family(28)
+    rules.check_family(15)
+    assert rules.tail_at_threshold(28) >= rules.min_tail
