@@ -78,6 +78,23 @@ sensitivity:
   episodes: 100
   blocked_seeds: 100
 
+# The tuning study (aqrr/study/tuning/protocol.py): every method tuned on the same grid on tuning seeds, then
+# its chosen setting and its protocol setting retrained on fresh test seeds. Declared before anything runs.
+tuning:
+  methods: [ddqn, ms_ddqn, ecms_ddqn, redist_only, aqrr]
+  scenarios: [fixed, random]
+  grid:                      # the same for every method; the protocol's (gamma, lr) = (0.6, 0.001) is a cell
+    gamma: [0.6, 0.75, 0.84, 0.9, 0.95]
+    lr: [0.0003, 0.001, 0.003]
+  tuning_seeds: {first: 1000, count: 20}   # disjoint from the main study's 0..99 and from the test seeds
+  test_seeds: {first: 2000, count: 100}
+  episodes: 100
+  # Mean return over the last report.last_episodes episodes of each training: the one objective every method
+  # shares. Reward per step rewards short episodes (an early collision ends one), and redistribution changes
+  # what a method's target optimises but not the return an episode earns.
+  criterion: average_return
+  budget: {methods: [ddqn, aqrr], multiple: 3, seeds: 30}  # chosen settings, 3x the episodes, test seeds 2000..2029
+
 # `python -m aqrr.commands.smoke` (make smoke) merges this over the values above in a temporary copy of the repo
 # and runs the same pipeline there. Nothing else reads it. Semantics stay those of the study (1000 steps
 # per episode): only the sizes shrink. One worker: starting a worker server costs a stage ~15 s on a slow
