@@ -60,6 +60,7 @@ verdicts:
     average_return: 1.0             # a tenth of DDQN's return on the fixed map; one goal reward (+10) in ten episodes
     success: 0.05                   # five points of success rate: one success more in every other training's last ten
     success_steps: 2.0              # two steps, 2-3% of a successful episode's 60-90 steps
+    average_steps: 2.0              # the same two steps for Formula 14's steps over all last episodes
     episodes_to_streak: 5.0         # five episodes, 5% of a training's 100
     return_std: 0.5                 # half a unit of return's spread over the last ten episodes
     success_return_std: 0.5         # the same for successful episodes only

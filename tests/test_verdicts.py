@@ -13,7 +13,7 @@ import yaml
 from aqrr.errors import ConfigError
 from aqrr.evaluation import summary
 from aqrr.learning import variants
-from aqrr.study import paired, trainings, verdicts
+from aqrr.study import paired, stats, trainings, verdicts
 from aqrr.study.options import Options
 from aqrr.study.reproduction import claims, difficulty, report, tables
 from aqrr.world import maps
@@ -346,16 +346,10 @@ def test_three_committed_numbers_match_the_committed_metrics():
 def test_tost_p_by_hand():
     # Resamples -0.5, -0.25, 0, 0.25, 0.5 and a margin of 0.4: at or below -0.4 one of 5, at or above +0.4
     # one of 5, so both one-sided p are (1 + 1) / 6 and the TOST p is 1/3; with a margin of 0.6 it is 1/6.
-    pair = paired.Paired(stats_estimate(0.0), np.array([-0.5, -0.25, 0.0, 0.25, 0.5]))
+    pair = paired.Paired(stats.Estimate(0.0, -0.5, 0.5, 5), np.array([-0.5, -0.25, 0.0, 0.25, 0.5]))
     assert pair.tost_p(0.4) == pytest.approx(2 / 6) and pair.tost_p(0.6) == pytest.approx(1 / 6)
     assert verdicts.equality(pair, 0.6, alpha=0.2) == "equivalent"
     assert verdicts.equality(pair, 0.4, alpha=0.2) == "inconclusive"  # the CI holds 0: not "different"
-
-
-def stats_estimate(v):
-    from aqrr.study import stats
-
-    return stats.Estimate(v, -0.5, 0.5, 5)
 
 
 def _two_variants(target: list[tuple[float, int, bool]], base: list[tuple[float, int, bool]]):

@@ -18,9 +18,11 @@ resamples are at least 2 · min_tail · m / α (`Rules.check_family`).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from aqrr.errors import ConfigError
 from aqrr.study import paired
@@ -69,11 +71,9 @@ class Rules:
     @classmethod
     def from_params_file(cls, path, **override) -> Rules:
         """From a params file's `verdicts` section, with fields overridden (tests make them quick)."""
-        import dataclasses
-
         import yaml
 
-        rules = cls.from_params(yaml.safe_load(open(path).read()).get("verdicts"))
+        rules = cls.from_params(yaml.safe_load(Path(path).read_text()).get("verdicts"))
         return dataclasses.replace(rules, **override)
 
     def margin(self, measure: str) -> float:
@@ -119,9 +119,10 @@ def equality(pair: paired.Paired, margin: float, alpha: float) -> str:
     return "different" if pair.side(0.0) else "inconclusive"
 
 
-def p_value(pair: paired.Paired, kind: str, margin: float) -> float:
-    """The p a verdict rests on: two-sided of θ = 0 for a direction, the TOST's for an equality."""
-    return pair.tost_p(margin) if kind == "equality" else pair.p(0.0)
+def p_value(pair: paired.Paired, verdict: str, margin: float, claim: str = "direction") -> float:
+    """The p a verdict rests on: the TOST's for an equality claim or an 'equivalent' verdict, else the
+    two-sided p of θ = 0."""
+    return pair.tost_p(margin) if claim == "equality" or verdict == "equivalent" else pair.p(0.0)
 
 
 def fmt_p(p: float) -> str:

@@ -233,7 +233,7 @@ def _method_claims(study, cache, s: str, opt: Options, evaluation, improvements)
         "success_steps",
         "steps of the last episodes that reached the goal; ",
     )
-    literal = _compare_row(claim, *vs("average_steps"), False, opt, name, "success_steps")
+    literal = _compare_row(claim, *vs("average_steps"), False, opt, name, "average_steps")
     steps = _both_ways(
         steps, literal, "on the steps of successful episodes", "Formula 14 literal", evidence=False
     )
@@ -305,7 +305,7 @@ def _improvement_claims(cache, improvements: pd.DataFrame, s: str, opt: Options)
         name = variants.label(r.variant)
         verdict = verdicts.direction(pair, 1, rules.margin("pct"), rules.alpha)
         other = verdicts.direction(pooled, 1, rules.margin("pct"), rules.alpha)
-        p = pair.tost_p(rules.margin("pct")) if verdict == "equivalent" else pair.p(0.0)
+        p = verdicts.p_value(pair, verdict, rules.margin("pct"))
         label = (
             verdict
             if other == verdict

@@ -106,18 +106,15 @@ def _best(sens: Sensitivity, q, levels, s: str, series: str | None = None, metri
     return top, vals[top]
 
 
-def _margin_key(q, metric: str) -> str:
-    return "pp" if q.name == "blocked" else metric
-
-
 def judge(q, pair: paired.Paired, sign: int, metric: str, sens: Sensitivity) -> tuple[str, float]:
     """(verdict, p) of a primary test under the declared rules."""
     rules = sens.opt.rules
-    margin = rules.margin(_margin_key(q, metric))
+    margin = rules.margin(q.margin or metric)
     if q.claim == "equality":
-        return verdicts.equality(pair, margin, rules.alpha), pair.tost_p(margin)
-    v = verdicts.direction(pair, sign, margin, rules.alpha)
-    return v, pair.tost_p(margin) if v == "equivalent" else pair.p(0.0)
+        v = verdicts.equality(pair, margin, rules.alpha)
+    else:
+        v = verdicts.direction(pair, sign, margin, rules.alpha)
+    return v, verdicts.p_value(pair, v, margin, q.claim)
 
 
 OneTest = Callable[[str, str], tuple[str, paired.Paired, str]]
@@ -144,7 +141,7 @@ def _per_scenario(q, sens: Sensitivity, one: OneTest, test: str, sign: int = 1, 
 
 
 def _fmt(q, pair: paired.Paired) -> str:
-    return pair.fmt(1, " pp") if _margin_key(q, q.metric) == "pp" else pair.fmt(4)
+    return pair.fmt(1, " pp") if q.margin == "pp" else pair.fmt(4)
 
 
 def _m(q, metric: str | None = None) -> str:

@@ -16,11 +16,11 @@ from __future__ import annotations
 import argparse
 import sys
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from aqrr.errors import ConfigError
 from aqrr.learning import variants
 from aqrr.learning.config import Config
+from aqrr.study.specfile import read_yaml, write_spec
 from aqrr.world import scenarios as world
 
 REFERENCE = "reference"
@@ -67,6 +67,9 @@ class Question:
     """The per-training measure its figure and answer rest on."""
     tested: tuple[str, ...] = ()
     """The scenarios its primary test is made on (empty: all of its scenarios)."""
+    margin: str = ""
+    """The declared margin (params.yaml's `verdicts.margins`) its primary test is judged at, where its
+    estimate is not in the metric's own unit ('pp' for a change of a % lead); empty: the metric's."""
     claim: str = "direction"
     """What its explanation predicts of its primary test: a sign ('direction') or equality ('equality')
     (`aqrr.study.verdicts`)."""
@@ -179,6 +182,7 @@ QUESTIONS: dict[str, Question] = {
             ),
             scenarios=("blocked", "random"),
             tested=("blocked",),
+            margin="pp",
             seeds="blocked_seeds",
         ),
         Question(
@@ -297,8 +301,6 @@ def spec(sweep: str, params: dict) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import yaml
-
     ap = argparse.ArgumentParser(
         prog="python -m aqrr.study.sensitivity.questions",
         description="Write the SPEC of one sensitivity sweep (for `aqrr sweep`) from the questions declared "
@@ -309,21 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--params", default="params.yaml", help="the study's params file (default: params.yaml)")
     ap.add_argument("--out", help="write the SPEC here (default: stdout)")
     args = ap.parse_args(argv)
-    try:
-        try:
-            params = yaml.safe_load(Path(args.params).read_text())
-        except (OSError, yaml.YAMLError) as err:
-            raise ConfigError(f"cannot read {args.params}: {err}") from None
-        text = yaml.safe_dump(spec(args.sweep, params or {}), sort_keys=False, allow_unicode=True)
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text)
-    else:
-        sys.stdout.write(text)
-    return 0
+    return write_spec(lambda: spec(args.sweep, read_yaml(args.params)), args.out)
 
 
 if __name__ == "__main__":

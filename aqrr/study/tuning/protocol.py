@@ -23,6 +23,7 @@ import numpy as np
 from aqrr.errors import ConfigError
 from aqrr.learning import variants
 from aqrr.learning.config import Config
+from aqrr.study.specfile import read_yaml, write_spec
 from aqrr.world import scenarios as world
 
 GRID_FIELDS = ("gamma", "lr")
@@ -234,10 +235,6 @@ def scores(runs, p: Protocol, scenario: str, last: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     import argparse
-    import sys
-    from pathlib import Path
-
-    import yaml
 
     ap = argparse.ArgumentParser(
         prog="python -m aqrr.study.tuning.protocol",
@@ -251,30 +248,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--chosen", help="the chosen settings (YAML of `choose`), for 'judging'")
     ap.add_argument("--out", help="write the SPEC here (default: stdout)")
     args = ap.parse_args(argv)
-    try:
-        try:
-            params = yaml.safe_load(Path(args.params).read_text()) or {}
-            chosen = yaml.safe_load(Path(args.chosen).read_text()) if args.chosen else None
-        except (OSError, yaml.YAMLError) as err:
-            raise ConfigError(
-                f"cannot read {getattr(err, 'filename', None) or 'a YAML file'}: {err}"
-            ) from None
-        if args.sweep == "judging":
-            if chosen is None:
-                raise ConfigError("the judging sweep needs --chosen FILE (the chosen settings)")
-            spec = judging_spec(params, args.scenario, chosen)
-        else:
-            spec = tuning_spec(params, args.scenario)
-        text = yaml.safe_dump(spec, sort_keys=False, allow_unicode=True)
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text)
-    else:
-        sys.stdout.write(text)
-    return 0
+
+    def make() -> dict:
+        params = read_yaml(args.params)
+        if args.sweep == "tuning":
+            return tuning_spec(params, args.scenario)
+        if not args.chosen:
+            raise ConfigError("the judging sweep needs --chosen FILE (the chosen settings)")
+        return judging_spec(params, args.scenario, read_yaml(args.chosen))
+
+    return write_spec(make, args.out)
 
 
 if __name__ == "__main__":
