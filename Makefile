@@ -8,7 +8,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: venv test test-fast lint study sensitivity smoke bench cartpole clean
+.PHONY: venv test test-fast lint study sensitivity tuning smoke bench cartpole clean
 
 venv: $(STAMP)
 
@@ -33,16 +33,22 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .
 
-# The full study at paper scale: dvc repro of the report stage and every train stage it depends on.
-study: $(STAMP)
-	PATH=$(abspath $(BIN)):$$PATH $(BIN)/dvc repro report
-
-# The sensitivity study (reports/sensitivity.md): its sweep stages, then its report. `aqrr sweep` starts a
-# local Ray, which binds to the machine's network address; NETNS runs it in a loopback-only network
-# namespace (needs root). `make sensitivity NETNS=` runs it without one.
+# `aqrr sweep` starts a local Ray, which binds to the machine's network address; NETNS runs the stages in a
+# loopback-only network namespace (needs root). `make study NETNS=` (or tuning, sensitivity) runs without one.
 NETNS ?= unshare -n sh -c 'ip link set lo up; exec "$$0" "$$@"'
+
+# The full study at paper scale: dvc repro of the report stage and every stage it depends on: the train
+# stages, and the tuning study, whose finding the report's first section quotes.
+study: $(STAMP)
+	PATH=$(abspath $(BIN)):$$PATH $(NETNS) $(BIN)/dvc repro report
+
+# The sensitivity study (reports/sensitivity.md): its sweep stages, then its report.
 sensitivity: $(STAMP)
 	PATH=$(abspath $(BIN)):$$PATH $(NETNS) $(BIN)/dvc repro sensitivity
+
+# The tuning study (reports/tuning.md): the tuning sweep, the choice, the judging sweep, then its report.
+tuning: $(STAMP)
+	PATH=$(abspath $(BIN)):$$PATH $(NETNS) $(BIN)/dvc repro tuning
 
 # Every stage end to end at smoke size in a temporary copy (outputs kept under $$SMOKE_DIR when set).
 smoke: $(STAMP)

@@ -88,6 +88,8 @@ stages:
       - runs/random/redist_only.ipynb
       - runs/random/prio_only.ipynb
       - runs/random/aqrr.ipynb
+      # The first section quotes the tuning study's finding in one line.
+      - reports/tuning/headline.md
     params:
       - report
       - verdicts
@@ -174,4 +176,109 @@ stages:
       - reports/sensitivity.md:
           cache: false
       - reports/sensitivity:
+          cache: false
+
+  # The tuning study (`make tuning`, docs/tuning.md): the SPEC of its tuning sweep from params.yaml's
+  # `tuning`, the sweep (every method at every grid cell on the tuning seeds), the choice (written to
+  # reports/tuning/chosen.yaml, committed), the judging sweep's SPEC from it and the sweep (the chosen and
+  # protocol settings on the test seeds, and the budget arm), then the report. Spec stages and sweeps as the
+  # sensitivity study's: a SPEC that comes out the same leaves its sweep as it is; a sweep keeps every cell
+  # whose config hash is unchanged, so a changed grid trains only its new cells.
+  tuning_spec:
+    cmd: >-
+      mkdir -p runs/tuning &&
+      python -m aqrr.study.tuning.protocol tuning --out runs/tuning/tuning.yaml
+    deps:
+      - aqrr
+    params:
+      - tuning
+      - config
+      - eval
+      - study.seeds
+    outs:
+      - runs/tuning/tuning.yaml
+
+  tuning_sweep:
+    cmd: aqrr sweep runs/tuning/tuning.yaml --out runs/tuning/tuning
+    deps:
+      - aqrr/__init__.py
+      - aqrr/errors.py
+      - aqrr/world
+      - aqrr/learning
+      - aqrr/evaluation
+      - aqrr/sweep
+      - runs/tuning/tuning.yaml
+    outs:
+      - runs/tuning/tuning:
+          persist: true
+
+  tuning_choice:
+    cmd: >-
+      python -m aqrr.study.tuning.protocol choose --runs runs/tuning/tuning --out reports/tuning/chosen.yaml
+    deps:
+      - aqrr
+      - runs/tuning/tuning
+    params:
+      - tuning
+      - report.last_episodes
+    outs:
+      - reports/tuning/chosen.yaml:
+          cache: false
+
+  judging_spec:
+    cmd: >-
+      python -m aqrr.study.tuning.protocol judging --chosen reports/tuning/chosen.yaml
+      --out runs/tuning/judging.yaml
+    deps:
+      - aqrr
+      - reports/tuning/chosen.yaml
+    params:
+      - tuning
+      - config
+      - eval
+      - study.seeds
+    outs:
+      - runs/tuning/judging.yaml
+
+  judging_sweep:
+    cmd: aqrr sweep runs/tuning/judging.yaml --out runs/tuning/judging
+    deps:
+      - aqrr/__init__.py
+      - aqrr/errors.py
+      - aqrr/world
+      - aqrr/learning
+      - aqrr/evaluation
+      - aqrr/sweep
+      - runs/tuning/judging.yaml
+    outs:
+      - runs/tuning/judging:
+          persist: true
+
+  tuning:
+    cmd: >-
+      mkdir -p runs reports &&
+      jupytext --to ipynb --output - notebooks/tuning.py
+      | papermill --no-progress-bar - runs/tuning.ipynb
+      -p runs runs/tuning -p chosen reports/tuning/chosen.yaml -p out reports
+      -p last_episodes ${report.last_episodes} -p n_resamples ${report.n_resamples}
+      -p bootstrap_seed ${report.bootstrap_seed} -p params_file params.yaml
+    deps:
+      - aqrr
+      - notebooks/tuning.py
+      - reports/tuning/chosen.yaml
+      - runs/tuning/tuning
+      - runs/tuning/judging
+    params:
+      - report
+      - verdicts
+      - tuning
+    outs:
+      - runs/tuning.ipynb
+      - reports/tuning.md:
+          cache: false
+      - reports/tuning/tables:
+          cache: false
+      - reports/tuning/figures:
+          cache: false
+      - reports/tuning/headline.md:
           cache: false

@@ -95,6 +95,11 @@ tuning:
   # what a method's target optimises but not the return an episode earns.
   criterion: average_return
   budget: {methods: [ddqn, aqrr], multiple: 3, seeds: 30}  # chosen settings, 3x the episodes, test seeds 2000..2029
+  # The measures of the declared family, which Holm corrects over on every scenario: each tuned method against
+  # tuned DDQN, tuned AQRR-DDQN against tuned redistribution only, and the budget arm's AQRR-DDQN against
+  # DDQN. The criterion, the paper's own headline measure and the held-out maps' success. Every other
+  # interval (the other measures, each method against its protocol, selection optimism) is exploratory.
+  family: [average_return, average_reward_per_step, greedy_success]
 
 # `python -m aqrr.commands.smoke` (make smoke) merges this over the values above in a temporary copy of the repo
 # and runs the same pipeline there. Nothing else reads it. Semantics stay those of the study (1000 steps
@@ -107,3 +112,9 @@ smoke:
   trace: {seeds: 1, episodes: 2}
   report: {n_resamples: 200, random_maps_shown: 3}
   sensitivity: {seeds: 2, episodes: 3, blocked_seeds: 2}
+  tuning:
+    grid: {gamma: [0.6, 0.9], lr: [0.001]}
+    tuning_seeds: {first: 1000, count: 2}
+    test_seeds: {first: 2000, count: 3}
+    episodes: 3
+    budget: {seeds: 2}

@@ -1,5 +1,5 @@
-"""The pipeline at smoke size: `python -m aqrr.commands.smoke` runs every train stage and the report, and
-every sensitivity sweep and its report (dvc repro)."""
+"""The pipeline at smoke size: `python -m aqrr.commands.smoke` runs every train stage and the report, every
+sensitivity sweep and its report, and the tuning study's stages (dvc repro)."""
 
 import os
 import subprocess
@@ -38,7 +38,10 @@ def test_smoke_end_to_end(tmp_path):
     assert "Table 2" in readme and "Which of the paper's claims" in readme
     assert list((work / "runs").glob("*/*.rrd")), "no rerun recording"
     assert (work / "reports" / "notebooks" / "train-fixed-aqrr.html").exists()
-    if smoke.can_isolate():  # the sensitivity sweeps ran (Ray, in a loopback-only namespace)
-        report = (work / "reports" / "sensitivity.md").read_text()
-        assert "## What explains AQRR's gain" in report and "## Horizon" in report
-        assert len(list((work / "reports" / "sensitivity" / "figures").glob("*.png"))) == len(QUESTIONS)
+    report = (work / "reports" / "sensitivity.md").read_text()
+    assert "## What explains AQRR's gain" in report and "## Horizon" in report
+    assert len(list((work / "reports" / "sensitivity" / "figures").glob("*.png"))) == len(QUESTIONS)
+    tuning = (work / "reports" / "tuning.md").read_text()
+    assert "## The answer" in tuning and "## The budget arm" in tuning
+    headline = (work / "reports" / "tuning" / "headline.md").read_text().strip()
+    assert headline in readme, "the main report quotes the tuning study's line"

@@ -85,6 +85,12 @@ def test_the_sweep_stage_depends_on_every_module_a_cell_runs():
     assert any(d.endswith(".yaml") for d in stage["deps"]), "the sweep stage depends on its SPEC"
 
 
+def test_every_sweep_stage_depends_on_what_a_cell_runs():
+    stages = _stages()
+    for name in ("tuning_sweep", "judging_sweep"):
+        assert _code_deps(stages[name]) == _code_deps(stages["sweep"]), name
+
+
 def test_the_closure_follows_function_level_imports(tmp_path):
     """The checks above are only as good as the import reader: a lazy import inside a function counts."""
     entry = tmp_path / "entry.py"

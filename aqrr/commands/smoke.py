@@ -2,10 +2,11 @@
 
 Copies the repository (without .venv, runs, caches or the DVC cache) to $SMOKE_DIR or a temporary folder,
 merges the ``smoke:`` section of params.yaml over the study protocol there, runs ``dvc repro`` (every train
-stage and the report, every sensitivity sweep and its report) and checks that the reports, the tables, the
-figures and the recordings exist. The sweeps start a local Ray, so the whole run goes inside a loopback-only
-network namespace (`NETNS`); where none can be made (no root, no ``unshare``), only the main study runs.
-Nothing outside the copy is touched. With $SMOKE_DIR set, the copy and its outputs stay there.
+stage and the report, every sensitivity sweep and its report, the tuning study's stages) and checks that the
+reports, the tables, the figures and the recordings exist. The sweeps start a local Ray, so the whole run
+goes inside a loopback-only network namespace (`NETNS`) where one can be made (root, ``unshare`` and ``ip``);
+elsewhere Ray binds to the machine's address as it does by default. Nothing outside the copy is touched.
+With $SMOKE_DIR set, the copy and its outputs stay there.
 """
 
 from __future__ import annotations
@@ -78,27 +79,37 @@ def prepare(dest: Path) -> Path:
 
 NETNS = ["unshare", "-n", "sh", "-c", 'ip link set lo up; exec "$0" "$@"']
 """A fresh network namespace with only loopback up, so that Ray binds to nothing outside the machine."""
-SENSITIVITY_FILES = ("reports/sensitivity.md", "reports/sensitivity/figures/horizon.png")
+SWEEP_FILES = (
+    "reports/sensitivity.md",
+    "reports/sensitivity/figures/horizon.png",
+    "reports/tuning.md",
+    "reports/tuning/chosen.yaml",
+    "reports/tuning/headline.md",
+    "reports/tuning/figures/heatmaps.png",
+    "reports/tuning/figures/forest.png",
+)
+TUNING_STAGES = 6
+"""tuning_spec, tuning_sweep, tuning_choice, judging_spec, judging_sweep, tuning."""
 
 
 def can_isolate() -> bool:
     return os.geteuid() == 0 and all(shutil.which(t) for t in ("unshare", "ip"))
 
 
-def expected_stages(sensitivity: bool = True) -> int:
+def expected_stages(sweeps_too: bool = True) -> int:
     """A train stage per study scenario and variant, and the report; a spec and a sweep stage per
-    sensitivity sweep, and its report."""
+    sensitivity sweep, and its report; the tuning study's stages."""
     from aqrr.learning.variants import study_variants
     from aqrr.study.sensitivity.questions import sweeps
     from aqrr.world.scenarios import study_scenarios
 
     study = len(study_scenarios()) * len(study_variants()) + 1
-    return study + (2 * len(sweeps()) + 1 if sensitivity else 0)
+    return study + (2 * len(sweeps()) + 1 + TUNING_STAGES if sweeps_too else 0)
 
 
-def check(work: Path, sensitivity: bool = True) -> list[str]:
+def check(work: Path) -> list[str]:
     """What is missing from a finished smoke run (empty when all is there)."""
-    missing, stages = [], expected_stages(sensitivity)
+    missing, stages = [], expected_stages()
     trains = expected_stages(False) - 1
     for rel in (
         "reports/README.md",
@@ -114,7 +125,7 @@ def check(work: Path, sensitivity: bool = True) -> list[str]:
         "reports/notebooks/report.html",
         "reports/recordings/greedy_paths.rrd",
         "dvc.lock",
-        *(SENSITIVITY_FILES if sensitivity else ()),
+        *SWEEP_FILES,
     ):
         if not (work / rel).is_file():
             missing.append(rel)
@@ -149,16 +160,11 @@ def main(argv: list[str] | None = None) -> int:
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
     env.pop("SMOKE_DIR", None)
     env["RAY_USAGE_STATS_ENABLED"] = "0"
-    sensitivity = can_isolate()
-    if sensitivity:
-        cmd = [*NETNS, "dvc", "repro"]
-    else:
-        cmd = ["dvc", "repro", "report"]
-        print("smoke: no loopback-only network namespace here (needs root, unshare and ip), so no Ray: the")
-        print("smoke: sensitivity stages are left out")
-    print(f"smoke: {' '.join(cmd[-2:]) if sensitivity else ' '.join(cmd)} in {work}", flush=True)
+    # The sweeps' Ray binds to this machine's address unless a loopback-only namespace holds it.
+    cmd = [*NETNS, "dvc", "repro"] if can_isolate() else ["dvc", "repro"]
+    print(f"smoke: dvc repro in {work}", flush=True)
     proc = subprocess.run(cmd, cwd=work, env=env)
-    missing = check(work, sensitivity) if proc.returncode == 0 else ["dvc repro failed"]
+    missing = check(work) if proc.returncode == 0 else ["dvc repro failed"]
     elapsed = time.time() - t0
     try:
         if missing:

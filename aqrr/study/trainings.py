@@ -21,6 +21,9 @@ its literal average steps look efficient; the measures here separate outcome fro
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 
@@ -67,3 +70,37 @@ def per_training(episodes: pd.DataFrame, last: int = 10, streak: int = STREAK) -
         }
     )
     return base.join(extra.reindex(base.index))
+
+
+def per_training_greedy(eval_table: pd.DataFrame) -> pd.DataFrame:
+    """Per seed: the share of evaluation maps reached and the mean optimality ratio where reached."""
+    g = eval_table.groupby("seed")
+    return pd.DataFrame(
+        {
+            "greedy_success": g["success"].mean().astype(float),
+            "greedy_optimality": g["optimality_ratio"].mean(),
+        }
+    )
+
+
+def load_cell(path: Path, last: int) -> tuple[pd.DataFrame, dict, int, pd.DataFrame | None]:
+    """(per-training frame, timing, evaluation maps per training, evaluation table) of one finished sweep
+    cell (docs/sweep.md): `per_training` joined with `per_training_greedy` where the cell was evaluated."""
+    from aqrr.learning.rundir import SWEEP_MARKER, RunDir
+
+    d = RunDir(path)
+    if not (path / SWEEP_MARKER).is_file():
+        raise FileNotFoundError(f"no finished cell at {path} (no {SWEEP_MARKER}); run its sweep first")
+    frame, maps, table = per_training(d.read_episodes(), last), 0, None
+    if d.has_eval():
+        table = d.read_eval()[0]
+        frame = frame.join(per_training_greedy(table))
+        maps = int(table.groupby("seed")["map_seed"].nunique().max())
+    m = json.loads((path / SWEEP_MARKER).read_text())
+    timing = {
+        # A group's cells share its training's time (aqrr.sweep.groups): each counts its share.
+        "cell_s": float(m.get("train_s", np.nan)) / m.get("group_size", 1) + float(m.get("eval_s", np.nan)),
+        "started": float(m.get("started_at", np.nan)),
+        "finished": float(m.get("finished_at", np.nan)),
+    }
+    return frame, timing, maps, table

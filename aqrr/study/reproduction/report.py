@@ -220,9 +220,19 @@ def write_reproduction_report(
         "greedy_maps": opt.random_maps_shown,
         "greedy_mb": greedy.stat().st_size / 1e6 if greedy is not None else 0.0,
     }
+    values["tuning_headline"] = tuning_headline(out)
     path = out / "README.md"
     path.write_text(render_readme(values))
     return path
+
+
+def tuning_headline(out: Path) -> str:
+    """The tuning study's one line (its stage writes reports/tuning/headline.md, which the report stage
+    depends on), or where it would come from."""
+    path = out / "tuning" / "headline.md"
+    if path.is_file():
+        return path.read_text().strip()
+    return "Tuned against tuned: not run here (`make tuning` writes reports/tuning.md and this line)."
 
 
 def _figures(study, opt: Options, w: _Writer) -> dict[str, str]:

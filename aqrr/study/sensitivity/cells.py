@@ -10,7 +10,6 @@ trainings; a comparison of two arms of one scenario is paired by seed (`aqrr.stu
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,14 +17,12 @@ import numpy as np
 import pandas as pd
 
 from aqrr.learning import variants
-from aqrr.learning.rundir import SWEEP_MARKER, RunDir
 from aqrr.study import paired, stats
 from aqrr.study.options import Options
 from aqrr.study.reproduction.difficulty import map_detours
 from aqrr.study.sensitivity.questions import QUESTIONS, Arm, Question, cell_of
-from aqrr.study.trainings import per_training
+from aqrr.study.trainings import load_cell
 
-MARKER = SWEEP_MARKER
 METRICS = {
     "average_reward_per_step": "reward per step",
     "reward_per_step_pooled": "reward per step (Σ return / Σ steps)",
@@ -74,37 +71,6 @@ class Sensitivity:
                     if a.variant == variant and not a.set and a.budget == 1 and a.on(scenario):
                         return self.frame(q, a, scenario)
         raise KeyError(f"no reference cell of {variant} on {scenario}")
-
-
-def per_training_greedy(eval_table: pd.DataFrame) -> pd.DataFrame:
-    """Per seed: the share of evaluation maps reached and the mean optimality ratio where reached."""
-    g = eval_table.groupby("seed")
-    return pd.DataFrame(
-        {
-            "greedy_success": g["success"].mean().astype(float),
-            "greedy_optimality": g["optimality_ratio"].mean(),
-        }
-    )
-
-
-def load_cell(path: Path, last: int) -> tuple[pd.DataFrame, dict, int, pd.DataFrame | None]:
-    """(per-training frame, timing, evaluation maps per training, evaluation table) of one finished cell."""
-    d = RunDir(path)
-    if not (path / MARKER).is_file():
-        raise FileNotFoundError(f"no finished cell at {path} (no {MARKER}); run `make sensitivity`")
-    frame, maps, table = per_training(d.read_episodes(), last), 0, None
-    if d.has_eval():
-        table = d.read_eval()[0]
-        frame = frame.join(per_training_greedy(table))
-        maps = int(table.groupby("seed")["map_seed"].nunique().max())
-    m = json.loads((path / MARKER).read_text())
-    timing = {
-        # A group's cells share its training's time (aqrr.sweep.groups): each counts its share.
-        "cell_s": float(m.get("train_s", np.nan)) / m.get("group_size", 1) + float(m.get("eval_s", np.nan)),
-        "started": float(m.get("started_at", np.nan)),
-        "finished": float(m.get("finished_at", np.nan)),
-    }
-    return frame, timing, maps, table
 
 
 def load(runs: str | Path, opt: Options) -> Sensitivity:

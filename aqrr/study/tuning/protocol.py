@@ -1,13 +1,14 @@
 """The tuning study's protocol, read from params.yaml's `tuning` (declared there before anything runs), and
 the SPECs of its sweeps (docs/sweep.md):
 
-- a **tuning** sweep per scenario: every method at every (γ, lr) of the grid on the tuning seeds; `aqrr
-  sweep` groups a method's settings into one population;
+- the **tuning** sweep: every method at every (γ, lr) of the grid on the tuning seeds, on every scenario;
+  `aqrr sweep` groups a method's settings on a scenario into one population;
 - the **choice** (`choose`): per method and scenario, the grid cell with the highest mean of the criterion
-  over the tuning seeds (ties go to the earlier cell in grid order, γ first), written to a small YAML;
-- a **judging** sweep per scenario: each method at its chosen setting and at the protocol's, retrained on the
-  test seeds (a protocol setting that is also the chosen one is one cell), and the budget arm: the budget
-  methods at their chosen settings with a multiple of the episodes on the first of the test seeds.
+  over the tuning seeds (ties go to the earlier cell in grid order, γ first), written to a small YAML
+  (reports/tuning/chosen.yaml, committed);
+- the **judging** sweep: on every scenario, each method at its chosen setting and at the protocol's,
+  retrained on the test seeds (a protocol setting that is also the chosen one is one cell), and the budget
+  arm: the budget methods at their chosen settings with a multiple of the episodes on the first test seeds.
 
 Cell names say the setting, `<scenario>-<method>-gamma=<γ>-lr=<lr>[-budget=<k>x]`, so a cell is found from
 its setting and the chosen YAML alone.
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -26,6 +28,8 @@ from aqrr.learning.config import Config
 from aqrr.study.specfile import read_yaml, write_spec
 from aqrr.world import scenarios as world
 
+REDISTRIBUTION = "redist_only"
+"""The method AQRR-DDQN is judged against for what averaging and selection add, both tuned."""
 GRID_FIELDS = ("gamma", "lr")
 """The fields the grid sweeps, in the order a tie is broken and a cell is named."""
 
@@ -46,6 +50,8 @@ class Protocol:
     budget_seeds: int
     protocol: tuple[float, float]
     """(γ, lr) of params.yaml's `config`: every method's setting before tuning."""
+    family: tuple[str, ...] = ("average_return",)
+    """The measures of the declared family of tests (per-training columns)."""
 
     def grid(self) -> list[tuple[float, float]]:
         return [(g, lr) for g in self.gammas for lr in self.lrs]
@@ -127,11 +133,41 @@ def from_params(params: Mapping) -> Protocol:
     protocol = (float(config["gamma"]), float(config["lr"]))
     if protocol not in [(g, lr) for g in gammas for lr in lrs]:
         raise ConfigError(f"params: the protocol's (gamma, lr) = {protocol} must be a cell of tuning.grid")
+    family = tuple(t.get("family") or ())
+    if not family or not set(family) <= set(MEASURES):
+        raise ConfigError(
+            f"params: tuning.family must be a non-empty list of {', '.join(MEASURES)}, got {list(family)}"
+        )
+    for needed in (variants.BASELINE, variants.method(), REDISTRIBUTION):
+        if needed not in methods:
+            raise ConfigError(f"params: tuning.methods must hold {needed}: comparisons are made against it")
     return Protocol(
-        methods, scen, gammas, lrs, tuning, test, episodes, criterion, b_methods, multiple, b_seeds, protocol
+        methods,
+        scen,
+        gammas,
+        lrs,
+        tuning,
+        test,
+        episodes,
+        criterion,
+        b_methods,
+        multiple,
+        b_seeds,
+        protocol,
+        family,
     )
 
 
+MEASURES = {
+    "average_return": +1,
+    "average_reward_per_step": +1,
+    "reward_per_step_pooled": +1,
+    "success": +1,
+    "success_steps": -1,
+    "greedy_success": +1,
+    "greedy_optimality": -1,
+}
+"""The measures every comparison is made on (per-training columns), with the sign of 'better'."""
 CRITERIA = ("average_return",)
 """What a setting may be chosen by: a measure every method shares (reward redistribution changes what a
 method optimises, not the return an episode earns)."""
@@ -165,12 +201,15 @@ def _cell(p: Protocol, params: Mapping, scenario: str, method: str, setting, see
     return cell
 
 
-def tuning_spec(params: Mapping, scenario: str) -> dict:
-    """Every method at every grid cell on the tuning seeds, over params.yaml's `config`."""
+def tuning_spec(params: Mapping) -> dict:
+    """Every method at every grid cell on the tuning seeds on every scenario, over params.yaml's `config`.
+
+    One SPEC for all scenarios: its populations (a method on a scenario) share the machine's cores, so none
+    waits for another scenario's sweep to start."""
     p = from_params(params)
-    if scenario not in p.scenarios:
-        raise ConfigError(f"unknown tuning scenario {scenario!r}; choose one of: {', '.join(p.scenarios)}")
-    cells = [_cell(p, params, scenario, m, s, p.tuning_seeds) for m in p.methods for s in p.grid()]
+    cells = [
+        _cell(p, params, sc, m, s, p.tuning_seeds) for sc in p.scenarios for m in p.methods for s in p.grid()
+    ]
     return {"defaults": {"set": dict(params["config"])}, "cells": cells}
 
 
@@ -193,32 +232,34 @@ def choose(p: Protocol, scores: Mapping[tuple[str, str, tuple[float, float]], fl
     return out
 
 
-def judging_spec(params: Mapping, scenario: str, chosen: Mapping) -> dict:
-    """Each method at its chosen and its protocol setting on the test seeds (one cell where they are the
-    same), and the budget arm, over params.yaml's `config`."""
-    p = from_params(params)
+def picks(p: Protocol, chosen: Mapping, scenario: str) -> dict[str, tuple[float, float]]:
+    """{method: (γ, lr)} of the chosen settings on a scenario; one line if any is missing."""
     try:
-        picks = {
-            m: (float(chosen[scenario][m]["gamma"]), float(chosen[scenario][m]["lr"])) for m in p.methods
-        }
+        return {m: (float(chosen[scenario][m]["gamma"]), float(chosen[scenario][m]["lr"])) for m in p.methods}
     except (KeyError, TypeError, ValueError) as err:
         raise ConfigError(f"chosen settings: no gamma and lr of every method on {scenario}: {err}") from None
+
+
+def judging_spec(params: Mapping, chosen: Mapping) -> dict:
+    """On every scenario, each method at its chosen and its protocol setting on the test seeds (one cell where
+    they are the same), and the budget arm, over params.yaml's `config`."""
+    p = from_params(params)
     cells: dict[str, dict] = {}
-    for m in p.methods:
-        for setting in dict.fromkeys((picks[m], p.protocol)):
-            c = _cell(p, params, scenario, m, setting, p.test_seeds)
+    for sc in p.scenarios:
+        pick = picks(p, chosen, sc)
+        for m in p.methods:
+            for setting in dict.fromkeys((pick[m], p.protocol)):
+                c = _cell(p, params, sc, m, setting, p.test_seeds)
+                cells[c["name"]] = c
+        for m in p.budget_methods:
+            c = _cell(p, params, sc, m, pick[m], p.test_seeds[: p.budget_seeds], budget=p.budget_multiple)
             cells[c["name"]] = c
-    for m in p.budget_methods:
-        c = _cell(p, params, scenario, m, picks[m], p.test_seeds[: p.budget_seeds], budget=p.budget_multiple)
-        cells[c["name"]] = c
     return {"defaults": {"set": dict(params["config"])}, "cells": list(cells.values())}
 
 
 def scores(runs, p: Protocol, scenario: str, last: int) -> dict:
     """{(scenario, method, setting): the criterion's mean over the tuning seeds} of a finished tuning sweep
     under ``runs`` (its cells as `aqrr sweep` wrote them)."""
-    from pathlib import Path
-
     from aqrr.learning.rundir import SWEEP_MARKER, RunDir
     from aqrr.study.trainings import per_training
 
@@ -233,29 +274,62 @@ def scores(runs, p: Protocol, scenario: str, last: int) -> dict:
     return out
 
 
+def write_chosen(chosen: Mapping, out: str | Path, p: Protocol) -> None:
+    """The chosen settings as YAML, with a header saying what they are."""
+    import yaml
+
+    head = (
+        "# Written by the tuning_choice stage (python -m aqrr.study.tuning.protocol choose): per scenario\n"
+        f"# and method, the grid cell with the highest mean {p.criterion} over the tuning seeds\n"
+        f"# {p.tuning_seeds[0]}..{p.tuning_seeds[-1]} (score). The judging sweep retrains them on the test "
+        "seeds. Do not edit: rerun the stage.\n"
+    )
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(head + yaml.safe_dump(chosen, sort_keys=False))
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
+    import sys
 
     ap = argparse.ArgumentParser(
         prog="python -m aqrr.study.tuning.protocol",
-        description="Write the SPEC of one tuning-study sweep (for `aqrr sweep`) from params.yaml's tuning: "
-        "'tuning' (every method at every grid cell on the tuning seeds) or 'judging' (each method's chosen "
-        "and protocol settings on the test seeds, and the budget arm; needs --chosen). See docs/tuning.md.",
+        description="The tuning study's steps, from params.yaml's tuning, over every scenario of "
+        "tuning.scenarios: 'tuning' writes the SPEC (for `aqrr sweep`) of every method at every grid cell on "
+        "the tuning seeds; 'choose' reads that finished sweep (--runs) and writes each method's chosen "
+        "setting; 'judging' writes the SPEC of each method's chosen and protocol settings on the test seeds "
+        "and the budget arm (--chosen). See docs/tuning.md.",
     )
-    ap.add_argument("sweep", choices=("tuning", "judging"))
-    ap.add_argument("scenario", help="one of params.yaml's tuning.scenarios")
+    ap.add_argument("step", choices=("tuning", "choose", "judging"))
     ap.add_argument("--params", default="params.yaml", help="the study's params file (default: params.yaml)")
-    ap.add_argument("--chosen", help="the chosen settings (YAML of `choose`), for 'judging'")
-    ap.add_argument("--out", help="write the SPEC here (default: stdout)")
+    ap.add_argument("--chosen", help="'judging': the chosen settings (the YAML 'choose' wrote)")
+    ap.add_argument("--runs", help="'choose': the finished tuning sweep's directory")
+    ap.add_argument("--out", help="write the SPEC or the chosen settings here (default: stdout for a SPEC)")
     args = ap.parse_args(argv)
+
+    if args.step == "choose":
+        try:
+            if not args.runs or not args.out:
+                raise ConfigError("choose needs --runs DIR (the tuning sweep) and --out FILE")
+            params = read_yaml(args.params)
+            p = from_params(params)
+            last = int(params.get("report", {}).get("last_episodes", 10))
+            found = {}
+            for sc in p.scenarios:
+                found |= scores(args.runs, p, sc, last)
+            write_chosen(choose(p, found), args.out, p)
+        except ConfigError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        return 0
 
     def make() -> dict:
         params = read_yaml(args.params)
-        if args.sweep == "tuning":
-            return tuning_spec(params, args.scenario)
+        if args.step == "tuning":
+            return tuning_spec(params)
         if not args.chosen:
             raise ConfigError("the judging sweep needs --chosen FILE (the chosen settings)")
-        return judging_spec(params, args.scenario, read_yaml(args.chosen))
+        return judging_spec(params, read_yaml(args.chosen))
 
     return write_spec(make, args.out)
 
