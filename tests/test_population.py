@@ -195,10 +195,11 @@ def test_cells_that_share_structure_group_and_others_do_not():
         {"name": "c", "variant": "aqrr", "set": SET},
         {"name": "d", "variant": "ddqn", "set": {**SET, "batch_size": 16}},
         {"name": "e", "variant": "ddqn", "scenario": "fixed", "set": SET, "eval": {}},
+        {"name": "f", "variant": "ddqn", "episodes": 12, "set": {**SET, "gamma": 0.9}},  # 3x as long
     )
     assert batch_key(cs[0]) == batch_key(cs[1]) and batch_key(cs[0]) != batch_key(cs[2])
     groups = [[c.name for c in g] for g in group_cells(cs, max_rows=100, slots=1)]
-    assert sorted(groups) == [["a", "b"], ["c"], ["d"], ["e"]]
+    assert sorted(groups) == [["a", "b"], ["c"], ["d"], ["e"], ["f"]]
 
 
 def test_a_group_is_capped_by_rows_and_split_to_give_every_slot_work():

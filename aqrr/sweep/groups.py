@@ -1,10 +1,11 @@
 """Which cells of a sweep train as one population (docs/sweep.md, "Groups").
 
-Cells that may share a batch (the same scenario and device, and every structural config field equal:
-aqrr.learning.config.STRUCTURAL_FIELDS) are grouped, each group one Ray task that trains its cells as one
-population of (setting, seed) rows. A group holds at most `max_rows` rows; and since a group runs on one
-task's CPUs, a structural group whose work is more than one task slot's share of the sweep is split, so that
-every slot has work: the pieces are balanced by work (rows x episodes), largest first.
+Cells that may share a batch (the same scenario and device, every structural config field equal:
+aqrr.learning.config.STRUCTURAL_FIELDS, and the same number of episodes) are grouped, each group one Ray
+task that trains its cells as one population of (setting, seed) rows. A group holds at most `max_rows` rows;
+and since a group runs on one task's CPUs, a structural group whose work is more than one task slot's share
+of the sweep is split, so that every slot has work: the pieces are balanced by work (rows x episodes),
+largest first.
 """
 
 from __future__ import annotations
@@ -25,9 +26,11 @@ margin: a 300-row population's measured peak RSS is in docs/sweep.md)."""
 
 
 def batch_key(cell: Cell) -> tuple:
-    """What cells must share to train as one batch."""
+    """What cells must share to train as one task's batch. A population may mix episode counts, but its rows
+    that finish first keep stepping, masked, until the longest has finished: a 30-row cell of 300 episodes
+    would keep 200 rows of 100 stepping for 200 more, so cells of different lengths go to different tasks."""
     structure = tuple((name, repr(getattr(cell.config, name))) for name in STRUCTURAL_FIELDS)
-    return (cell.scenario, cell.device, structure)
+    return (cell.scenario, cell.device, cell.config.episodes, structure)
 
 
 def cost(cells: list[Cell]) -> int:
