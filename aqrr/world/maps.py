@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aqrr.world.geometry import WORLD_SIZE, kernel, path_exists, shortest_path
+from aqrr.errors import ConfigError
+from aqrr.world.geometry import WORLD_SIZE, kernel, path_exists, patrol_offset, segment_distance, shortest_path
 
 ROBOT_RADIUS = 0.3
 MAX_OBSTACLES = 7
@@ -53,6 +54,19 @@ class Map:
     start: np.ndarray  # (2,)
     goal: np.ndarray  # (2,)
     heading: float  # initial heading, radians, counter-clockwise from +x
+    motion: np.ndarray | None = None
+    """(n, 5) rows (ux, uy, length, speed, phase), one per circle, speed 0 for a still one (see
+    aqrr.world.geometry.patrol_offset); None: every circle is still. ``obstacles`` are the circles at step 0."""
+
+    def obstacles_at(self, t: float) -> np.ndarray:
+        """The circles at time t (steps since the episode began)."""
+        if self.motion is None:
+            return self.obstacles
+        out = np.array(self.obstacles, dtype=float)
+        for j, (ux, uy, length, speed, phase) in enumerate(self.motion):
+            d = patrol_offset(length, speed, phase, float(t))
+            out[j, 0], out[j, 1] = out[j, 0] + d * ux, out[j, 1] + d * uy
+        return out
 
 
 def _frozen(a) -> np.ndarray:
@@ -176,10 +190,14 @@ def detour(m: Map) -> float:
     return shortest_path(m.start, m.goal, m.obstacles, ROBOT_RADIUS)[0] / float(np.hypot(*(m.goal - m.start)))
 
 
-def _draw_random_map(map_seed: int, first_draws: int, min_detour: float | None = None) -> Map:
+def _draw_random_map(
+    map_seed: int, first_draws: int, min_detour: float | None = None, motion: Motion | None = None
+) -> Map:
     """The random map of ``map_seed``, drawing ``first_draws`` uniforms first and more as needed: the map is
     the same for any ``first_draws`` (a generator's doubles form one stream however the calls split it).
-    With ``min_detour``, a candidate is also rejected unless its detour is at least that."""
+    With ``min_detour``, a candidate is also rejected unless its detour is at least that. With ``motion``,
+    an accepted candidate's motion is drawn next from the same stream (MOTION_DRAWS uniforms), and the
+    candidate is rejected unless it fits (motion_fits)."""
     rng = np.random.Generator(np.random.PCG64(map_seed))  # = np.random.default_rng(map_seed)
     u = rng.random(first_draws)
     out, pos = np.empty(_OUT), 0
@@ -199,8 +217,160 @@ def _draw_random_map(map_seed: int, first_draws: int, min_detour: float | None =
         # Accept only maps where the robot can reach the goal (the oracle's existence answer).
         if path_exists(start, goal, circles, clearance=ROBOT_RADIUS):
             m = Map(circles, start, goal, float(out[_OUT - 1]))
+            if motion is not None:
+                while pos + MOTION_DRAWS > len(u):
+                    u = np.concatenate([u, rng.random(256)])
+                rows = np.empty((n, 5))
+                fits = _motion_candidate(u[pos : pos + MOTION_DRAWS], circles, start, goal, motion.share,
+                                         motion.speed, motion.length, rows)  # fmt: skip
+                pos += MOTION_DRAWS
+                if not fits:
+                    continue
+                rows.setflags(write=False)
+                m = Map(circles, start, goal, m.heading, rows)
             if min_detour is None or detour(m) >= min_detour:
                 return m
+
+
+# --- moving circles (docs/environment.md, "Moving obstacles") ---------------------------------------------
+
+MOTION_MODELS = ("patrol",)
+MOTION_TRIES = 8  # draws of a moving circle's patrol before its map is redrawn
+MOTION_DRAWS = MAX_OBSTACLES + 4 * MOTION_TRIES * MAX_OBSTACLES  # uniforms a candidate motion reads
+
+
+@dataclass(frozen=True)
+class Motion:
+    """How a moving scenario's circles move: its switches."""
+
+    model: str = "patrol"
+    """'patrol': back and forth along a straight segment at a constant speed (the only model so far)."""
+    share: float = 0.5
+    """Of a map's circles, the share that moves: round(share x n), at least one (a random subset)."""
+    speed: tuple[float, float] = (0.05, 0.3)
+    """m per step, uniform in this range (the robot moves STEP_LENGTH = 0.4)."""
+    length: tuple[float, float] = (2.0, 5.0)
+    """The patrol segment, m, uniform in this range; its direction is uniform, and where on its cycle the
+    circle starts (the phase) too."""
+
+    def __post_init__(self):
+        if self.model not in MOTION_MODELS:
+            raise ConfigError(f"unknown motion model {self.model!r}; choose one of: {', '.join(MOTION_MODELS)}")
+        if not 0.0 < self.share <= 1.0:
+            raise ConfigError(f"motion share must lie in (0, 1], got {self.share}")
+        if not 0.0 < self.speed[0] <= self.speed[1]:
+            raise ConfigError(f"motion speed must be a range 0 < lo <= hi, got {self.speed}")
+        if not self.speed[1] <= self.length[0] <= self.length[1]:  # at most one reversal per step
+            raise ConfigError(f"motion length must be a range from at least the top speed, got {self.length}")
+
+
+MOVING_RANDOM_MOTION = Motion()
+
+# The fixed map with three of its five circles patrolling (our choice): circle 0 swings away from the straight
+# line near the start and back, circle 2 patrols across the straight line into the gap between circles 1 and
+# 3, circle 4 patrols along the right wall. Each keeps the random maps' gaps (tests check it).
+_S = 1.0 / math.sqrt(1.25)
+MOVING_FIXED_MOTION = (
+    (_S, -0.5 * _S, 3.0, 0.1, 0.0),
+    (0.0, 0.0, 0.0, 0.0, 0.0),
+    (-1.0, 0.0, 5.0, 0.2, 0.0),
+    (0.0, 0.0, 0.0, 0.0, 0.0),
+    (0.0, -1.0, 4.0, 0.05, 0.0),
+)
+MOVING_FIXED_MOTION_RULES = Motion(share=0.6, speed=(0.05, 0.2), length=(3.0, 5.0))  # what the rows above are
+MOVING_FIXED_MAP = Map(FIXED_MAP.obstacles, FIXED_MAP.start, FIXED_MAP.goal, FIXED_MAP.heading,
+                       _frozen(MOVING_FIXED_MOTION))  # fmt: skip
+
+
+@kernel
+def _patrol_ends(circles, motion, j):
+    """The ends (ax, ay, bx, by) of circle j's patrol segment (both its centre when it is still)."""
+    x, y = circles[j, 0], circles[j, 1]
+    ux, uy, length, speed, phase = motion[j, 0], motion[j, 1], motion[j, 2], motion[j, 3], motion[j, 4]
+    if speed == 0.0:
+        return x, y, x, y
+    back = length - abs(length - phase)  # how far from the segment's first end the circle starts
+    ax, ay = x - back * ux, y - back * uy
+    return ax, ay, ax + length * ux, ay + length * uy
+
+
+@kernel
+def _patrol_fits(circles, motion, start, goal, j):
+    """Whether the area circle j sweeps (its patrol segment inflated by its radius) keeps MIN_GAP to the
+    walls and to the area every other circle sweeps, and POINT_CLEARANCE to the start and the goal."""
+    r = circles[j, 2]
+    ax, ay, bx, by = _patrol_ends(circles, motion, j)
+    if motion[j, 3] > 0.0:
+        for e in (ax, ay, bx, by):
+            if e < r + MIN_GAP or e > WORLD_SIZE - r - MIN_GAP:
+                return False
+        for px, py in ((start[0], start[1]), (goal[0], goal[1])):
+            if segment_distance(ax, ay, bx, by, px, py, px, py) < r + POINT_CLEARANCE:
+                return False
+    for k in range(len(circles)):
+        if k != j and (motion[j, 3] > 0.0 or motion[k, 3] > 0.0):
+            cx, cy, dx, dy = _patrol_ends(circles, motion, k)
+            if segment_distance(ax, ay, bx, by, cx, cy, dx, dy) < r + circles[k, 2] + MIN_GAP:
+                return False
+    return True
+
+
+@kernel
+def motion_fits(circles, motion, start, goal):
+    """Whether every circle's patrol fits (_patrol_fits). Then at every time the circles are disjoint and
+    inside the square, with the start and the goal free, so a path exists at every time (see path_exists)."""
+    for j in range(len(circles)):
+        if not _patrol_fits(circles, motion, start, goal, j):
+            return False
+    return True
+
+
+@kernel
+def _motion_candidate(u, circles, start, goal, share, speed, length, out):
+    """A motion for the circles from the uniforms u [MOTION_DRAWS] into out [n, 5], or False when a moving
+    circle finds no patrol that fits in MOTION_TRIES draws (the map is then redrawn).
+
+    The round(share x n) circles with the smallest u[j] move (at least one). In index order, each moving
+    circle draws (direction, length, speed, phase) from u[MAX_OBSTACLES + 4 (MOTION_TRIES j + k):][:4] for
+    tries k = 0, 1, ... until its patrol fits beside the circles before it (their patrols) and after it
+    (still until their turn, so a fit then is checked against this patrol)."""
+    n = len(circles)
+    moving = max(1, int(share * n + 0.5))
+    out[:, :] = 0.0
+    for j in range(n):
+        rank = 0
+        for q in range(n):
+            rank += u[q] < u[j]
+        if rank >= moving:
+            continue
+        fits = False
+        for k in range(MOTION_TRIES):
+            at = MAX_OBSTACLES + 4 * (MOTION_TRIES * j + k)
+            angle = 2.0 * math.pi * u[at]
+            seg = length[0] + (length[1] - length[0]) * u[at + 1]
+            out[j, 0], out[j, 1], out[j, 2] = math.cos(angle), math.sin(angle), seg
+            out[j, 3], out[j, 4] = speed[0] + (speed[1] - speed[0]) * u[at + 2], 2.0 * seg * u[at + 3]
+            if _patrol_fits(circles, out[:n], start, goal, j):
+                fits = True
+                break
+        if not fits:
+            return False
+    return True
+
+
+def moving_random_map(map_seed: int | None, motion: Motion = MOVING_RANDOM_MOTION) -> Map:
+    """The moving random map of ``map_seed``: a random map under the random rules whose circles move as
+    ``motion`` says; a candidate whose moving circles would sweep over the start or the goal, or come
+    within MIN_GAP of another circle or a wall, is redrawn (a pure function of the seed)."""
+    if map_seed is None or int(map_seed) < 0:
+        raise ValueError("a moving random map needs an integer map_seed >= 0")
+    return _moving_random_map(int(map_seed), motion)
+
+
+@functools.lru_cache(maxsize=16384)
+def _moving_random_map(map_seed: int, motion: Motion) -> Map:
+    first = 2 + 3 * CIRCLE_BATCH + 4 * POINT_BATCH + MOTION_DRAWS
+    return _draw_random_map(map_seed, first, motion=motion)
 
 
 def padded_obstacles(obstacles: np.ndarray, rows: int = MAX_OBSTACLES) -> np.ndarray:

@@ -17,6 +17,8 @@ HELD_OUT_BASE = 2**31
 """Training maps are drawn from [0, 2**31); held-out evaluation maps are named by seeds from here on."""
 BLOCKED_HELD_OUT_BASE = 2**32
 """The blocked scenario's own held-out map seeds (disjoint from the random scenario's)."""
+MOVING_HELD_OUT_BASE = 2**33
+"""The moving random scenario's own held-out map seeds (disjoint from the random and blocked ones')."""
 
 
 @dataclass(frozen=True)
@@ -34,6 +36,13 @@ class Scenario:
     """The paper table this scenario reproduces (2 or 3), or None."""
     in_study: bool = True
     """Part of the main study (dvc.yaml's train stages, the report); False: the sensitivity study's only."""
+    motion: maps.Motion | None = None
+    """How its circles move (the switches of aqrr.world.maps.Motion, which make_map draws from); None: they
+    are still. On a one-map scenario it describes the map's own patrols (tests hold them to it)."""
+
+    @property
+    def moving(self) -> bool:
+        return self.motion is not None
 
     def map(self, map_seed: int | None = None) -> maps.Map:
         if self.draws_map_seeds and (map_seed is None or map_seed < 0):
@@ -78,6 +87,24 @@ SCENARIOS: dict[str, Scenario] = {
             draws_map_seeds=True,
             held_out_base=BLOCKED_HELD_OUT_BASE,
             in_study=False,
+        ),
+        Scenario(
+            "moving_fixed",
+            "the fixed map with three of its circles patrolling",
+            lambda _seed: maps.MOVING_FIXED_MAP,
+            draws_map_seeds=False,
+            held_out_base=None,
+            in_study=False,
+            motion=maps.MOVING_FIXED_MOTION_RULES,
+        ),
+        Scenario(
+            "moving_random",
+            "random maps where about half of the circles patrol, a new map every episode",
+            maps.moving_random_map,
+            draws_map_seeds=True,
+            held_out_base=MOVING_HELD_OUT_BASE,
+            in_study=False,
+            motion=maps.MOVING_RANDOM_MOTION,
         ),
     )
 }
