@@ -64,7 +64,9 @@ def test_roles_and_lookups():
         Variant("x", VARIANTS["ddqn"].config, "X", "C0", "favourite")
     assert SCENARIOS["random"].eval_map_seeds(2) == [2**31, 2**31 + 1]
     assert SCENARIOS["fixed"].eval_map_seeds(2) is None
-    assert [SCENARIOS[s].table_name for s in SCENARIOS] == ["table2_fixed", "table3_random", "table_blocked"]
+    assert [SCENARIOS[s].table_name for s in SCENARIOS] == [
+        "table2_fixed", "table3_random", "table_blocked", "table_moving_fixed", "table_moving_random"
+    ]  # fmt: skip
     assert study_scenarios() == ("fixed", "random")  # blocked is the sensitivity study's alone
     assert SCENARIOS["blocked"].eval_map_seeds(1) == [2**32]
 

@@ -10,7 +10,7 @@ import math
 import numpy as np
 from gymnasium import spaces
 
-from aqrr.world.geometry import WORLD_SIZE, kernel, ray_length, swept_hit
+from aqrr.world.geometry import WORLD_SIZE, kernel, moving_hit, patrol_offset, ray_length, swept_hit
 from aqrr.world.maps import MAX_OBSTACLES, PAD_ROW, ROBOT_RADIUS
 from aqrr.world.scenarios import scenario as get_scenario
 
@@ -58,8 +58,9 @@ def observation(features: np.ndarray) -> np.ndarray:
     return np.minimum(obs, 1.0, out=obs)
 
 
-def _observation_space() -> spaces.Box:
-    return spaces.Box(-1.0, 1.0, (OBS_DIM,), dtype=np.float32)
+def _observation_space(obs_stack: int = 1) -> spaces.Box:
+    """OBS_DIM floats, or the last ``obs_stack`` observations side by side, oldest first."""
+    return spaces.Box(-1.0, 1.0, (OBS_DIM * obs_stack,), dtype=np.float32)
 
 
 # Rows of ``_Core.table`` [_ROWS, N] (one column per sub-env). The first _MAP_ROWS are what a reset writes:
@@ -72,6 +73,11 @@ _MAP_ROWS = _COUNT + 1
 _R2, _REACH2 = _MAP_ROWS, _MAP_ROWS + _M  # [M] each: r^2 and (r + robot radius)^2
 _COS, _SIN, _DIST = range(_REACH2 + _M, _REACH2 + _M + 3)
 _ROWS = _DIST + 1
+# A core that runs moving circles has M rows more of each: the centres at step 0 and the patrols
+# (aqrr.world.geometry.patrol_offset). A still core's table stops at _ROWS, so its step and its checkpoints
+# are those of before moving circles existed.
+_X0, _Y0, _UX, _UY, _LEN, _SPEED, _PHASE = (_ROWS + k * _M for k in range(7))
+_ROWS_MOVING = _ROWS + 7 * _M
 
 
 def _generator(state: dict) -> np.random.Generator:
@@ -97,6 +103,7 @@ class _Core:
         max_episode_steps: int,
         collision_terminates: bool,
         progress_scale=REWARD_PROGRESS_SCALE,
+        obs_stack: int = 1,
     ):
         n = num_envs
         self.n = n
@@ -111,6 +118,21 @@ class _Core:
         self.table[_COS] = 1.0
         self.map_seeds = np.full(n, -1, dtype=np.int64)
         self.needs_reset = np.zeros(n, dtype=bool)
+        self.obs_stack = int(obs_stack)
+        self.history = np.zeros((n, self.obs_stack, OBS_DIM), dtype=np.float32)  # oldest first
+        if get_scenario(scenario).moving:
+            self._add_motion_rows()
+        self._bind()
+
+    @property
+    def moving(self) -> bool:
+        return len(self.table) == _ROWS_MOVING
+
+    def _add_motion_rows(self) -> None:
+        """Give the table the motion rows (all circles still), on the first moving map of a still core."""
+        rows = np.zeros((_ROWS_MOVING - _ROWS, self.n))
+        rows[: 2 * _M] = self.table[: 2 * _M]
+        self.table = np.concatenate([self.table, rows])
         self._bind()
 
     def _bind(self) -> None:
@@ -124,20 +146,29 @@ class _Core:
     def state_dict(self) -> dict:
         """The mutable state as arrays and plain values: the table, the map seeds, the pending resets and
         each sub-env's generator state (None where it has none yet)."""
-        return {
+        state = {
             "table": self.table.copy(),
             "map_seeds": self.map_seeds.copy(),
             "needs_reset": self.needs_reset.copy(),
             "rngs": [None if r is None else r.bit_generator.state for r in self.rngs],
         }
+        if self.obs_stack > 1:
+            state["history"] = self.history.copy()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
-        if state["table"].shape != self.table.shape:
+        if state["table"].shape[1] != self.n:
             raise ValueError(f"env state for {state['table'].shape[1]} sub-envs, this env has {self.n}")
+        if len(state["table"]) == _ROWS_MOVING and not self.moving:
+            self._add_motion_rows()
+        if state["table"].shape != self.table.shape:
+            raise ValueError("env state of an env with moving circles, this env has none")
         self.table[...] = state["table"]  # in place: the named views stay bound
         self.map_seeds[...] = state["map_seeds"]
         self.needs_reset[...] = state["needs_reset"]
         self.rngs = [None if st is None else _generator(st) for st in state["rngs"]]
+        if self.obs_stack > 1:
+            self.history[...] = state["history"]
 
     # --- reset -------------------------------------------------------------------------------------------
     def reset(self, idx, map_seeds=None, maps=None) -> None:
@@ -159,9 +190,14 @@ class _Core:
             if len(circles) > _M:  # checked for every map before any is written
                 raise ValueError(f"a map may hold at most {MAX_OBSTACLES} obstacles, got {len(circles)}")
             start, goal = np.asarray(m.start, dtype=float), np.asarray(m.goal, dtype=float)
-            chosen.append((i, seed, circles, start, goal, float(m.heading)))
-        for i, seed, circles, start, goal, heading in chosen:
+            motion = _checked_motion(getattr(m, "motion", None), len(circles))
+            chosen.append((i, seed, circles, start, goal, float(m.heading), motion))
+        if not self.moving and any(c[-1] is not None for c in chosen):
+            self._add_motion_rows()
+        for i, seed, circles, start, goal, heading, motion in chosen:
             _write_map(self.table, i, circles, start, goal, heading)
+            if self.moving:
+                _write_motion(self.table, i, np.zeros((0, 5)) if motion is None else motion)
             self.map_seeds[i] = seed
             self.needs_reset[i] = False
 
@@ -171,6 +207,17 @@ class _Core:
         features, clearance = np.empty((OBS_DIM, self.n)), np.empty(self.n)
         _sense_kernel(self.table, _RAY_COS_SIN, features, clearance)
         return observation(features), clearance
+
+    def stacked(self, obs, fresh):
+        """The observations [N, OBS_DIM] as the agent sees them: with obs_stack k > 1, the last k side by
+        side, oldest first, a sub-env that starts an episode (``fresh``) having k copies of its first."""
+        if self.obs_stack == 1:
+            return obs
+        h = self.history
+        h[:, :-1] = h[:, 1:]
+        h[:, -1] = obs
+        h[fresh] = obs[fresh, None]
+        return h.reshape(self.n, -1).copy()
 
     # --- step --------------------------------------------------------------------------------------------
     def step(self, actions):
@@ -182,6 +229,7 @@ class _Core:
         if np.count_nonzero(auto):
             self.reset(np.flatnonzero(auto).tolist())
         obs, clearance = self.sense()
+        obs = self.stacked(obs, auto)
 
         rewards, flags = np.empty((5, self.n)), np.empty((5, self.n), dtype=bool)
         _reward_kernel(
@@ -209,7 +257,7 @@ class _Core:
         """Turn, then move unless the swept disc collides. Returns the collision flags and the distance to
         the goal before the move."""
         collision, d_prev = np.empty(self.n, dtype=bool), np.empty(self.n)
-        _move_kernel(self.table, actions, _TURNS, collision, d_prev)
+        (_move_moving_kernel if self.moving else _move_kernel)(self.table, actions, _TURNS, collision, d_prev)
         return collision, d_prev
 
     # --- views -------------------------------------------------------------------------------------------
@@ -225,6 +273,21 @@ class _Core:
     @property
     def counts(self) -> np.ndarray:
         return self.table[_COUNT].astype(np.int64)
+
+
+def _checked_motion(motion, n: int) -> np.ndarray | None:
+    """A map's motion rows as floats [n, 5], or None when every circle is still; a bad one raises."""
+    if motion is None:
+        return None
+    motion = np.asarray(motion, dtype=float)
+    if motion.shape != (n, 5):
+        raise ValueError(f"a map's motion needs rows (ux, uy, length, speed, phase), got {motion.shape}")
+    ux, uy, length, speed, phase = motion.T
+    on = speed > 0.0
+    bad = (speed < 0.0) | (on & ((length < speed) | (phase < 0.0) | (phase >= 2.0 * length)))
+    if bad.any() or not np.allclose(np.hypot(ux[on], uy[on]), 1.0):
+        raise ValueError("a patrol needs speed >= 0, length >= speed, phase in [0, 2 length), unit direction")
+    return motion if on.any() else None
 
 
 # The step's compiled loops over sub-envs (see aqrr.world.geometry.kernel), reading and writing
@@ -250,6 +313,39 @@ def _move_kernel(t, actions, turns, collision, d_prev):
         collision[i] = hit
         if not hit:
             t[_X, i], t[_Y, i] = px, py = ex, ey
+        d_prev[i] = t[_DIST, i]
+        t[_DIST, i] = math.hypot(t[_GOAL_X, i] - px, t[_GOAL_Y, i] - py)
+        t[_STEPS, i] += 1.0
+
+
+@kernel
+def _move_moving_kernel(t, actions, turns, collision, d_prev):
+    """_move_kernel on a table with motion rows: the swept disc is tested against each circle in the
+    circle's frame over the step (aqrr.world.geometry.moving_hit; a still circle gets the same test as in
+    _move_kernel), then every patrolling circle moves to where it is at the step's end."""
+    limit = _HALF - ROBOT_RADIUS
+    for i in range(t.shape[1]):
+        h = t[_HEADING, i] + turns[actions[i]]
+        h = np.remainder(h + math.pi, 2.0 * math.pi) - math.pi
+        ch, sh = math.cos(h), math.sin(h)
+        t[_HEADING, i], t[_COS, i], t[_SIN, i] = h, ch, sh
+        px, py = t[_X, i], t[_Y, i]
+        vx, vy = STEP_LENGTH * ch, STEP_LENGTH * sh
+        ex, ey = px + vx, py + vy
+        hit = np.maximum(abs(ex - _HALF), abs(ey - _HALF)) > limit
+        step = t[_STEPS, i]
+        for j in range(_M):
+            hit |= moving_hit(
+                px, py, vx, vy, t[j, i], t[_M + j, i], t[_UX + j, i], t[_UY + j, i],
+                t[_LEN + j, i], t[_SPEED + j, i], t[_PHASE + j, i], step, t[_REACH2 + j, i],
+            )  # fmt: skip
+        collision[i] = hit
+        if not hit:
+            t[_X, i], t[_Y, i] = px, py = ex, ey
+        for j in range(_M):
+            if t[_SPEED + j, i] > 0.0:
+                d = patrol_offset(t[_LEN + j, i], t[_SPEED + j, i], t[_PHASE + j, i], step + 1.0)
+                t[j, i], t[_M + j, i] = t[_X0 + j, i] + d * t[_UX + j, i], t[_Y0 + j, i] + d * t[_UY + j, i]
         d_prev[i] = t[_DIST, i]
         t[_DIST, i] = math.hypot(t[_GOAL_X, i] - px, t[_GOAL_Y, i] - py)
         t[_STEPS, i] += 1.0
@@ -324,3 +420,13 @@ def _write_map(t, i, circles, start, goal, heading):
     t[_HEADING, i], t[_STEPS, i], t[_COUNT, i] = heading, 0.0, len(circles)
     t[_COS, i], t[_SIN, i] = math.cos(heading), math.sin(heading)
     t[_DIST, i] = math.hypot(goal[0] - start[0], goal[1] - start[1])
+
+
+@kernel
+def _write_motion(t, i, motion):
+    """Sub-env i's motion rows for a new episode, after _write_map: the circles at step 0 and their patrols
+    (motion [n, 5], or no rows when every circle is still)."""
+    for j in range(_M):
+        t[_X0 + j, i], t[_Y0 + j, i] = t[j, i], t[_M + j, i]  # as _write_map wrote them (padded)
+        for k, row in enumerate((_UX, _UY, _LEN, _SPEED, _PHASE)):
+            t[row + j, i] = motion[j, k] if j < len(motion) else 0.0

@@ -19,6 +19,10 @@ Semantics (see docs/environment.md for the full table):
   the env's own limit agree).
 - Vector env: NEXT_STEP autoreset. The step after a sub-env ended returns its reset observation, reward 0,
   terminated/truncated False, ignores its action and sets ``info["autoreset"]``.
+- Moving circles (scenarios ``moving_fixed``, ``moving_random``, or a given Map with ``motion``): they move
+  every step, collision is tested continuously in each circle's frame, and ``obstacles`` are the circles at
+  the current step. ``obs_stack=k`` (any scenario) makes the observation the last k observations side by
+  side, oldest first (an episode starts with k copies of its first), so that the agent can see motion.
 """
 
 from __future__ import annotations
@@ -52,10 +56,12 @@ from aqrr.world.maps import ROBOT_RADIUS
 from aqrr.world.scenarios import scenario as get_scenario
 
 
-def _check_kwargs(scenario, max_episode_steps, render_mode, modes):
+def _check_kwargs(scenario, max_episode_steps, render_mode, modes, obs_stack=1):
     get_scenario(scenario)  # an unknown name raises the one-line error
     if max_episode_steps is None or int(max_episode_steps) < 1:
         raise ValueError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}")
+    if isinstance(obs_stack, bool) or not isinstance(obs_stack, int | np.integer) or obs_stack < 1:
+        raise ValueError(f"obs_stack must be a positive integer, got {obs_stack!r}")
     if render_mode is not None and render_mode not in modes:
         raise ValueError(f"unknown render_mode {render_mode!r}; allowed: {', '.join(modes)}")
 
@@ -77,14 +83,15 @@ class PathPlanningEnv(gymnasium.Env):
         collision_terminates: bool = True,
         progress_scale: float = REWARD_PROGRESS_SCALE,
         render_mode: str | None = None,
+        obs_stack: int = 1,
     ):
-        _check_kwargs(scenario, max_episode_steps, render_mode, self.metadata["render_modes"])
+        _check_kwargs(scenario, max_episode_steps, render_mode, self.metadata["render_modes"], obs_stack)
         self.scenario = scenario
         self.render_mode = render_mode
         self.robot_radius = ROBOT_RADIUS
-        self.observation_space = _observation_space()
+        self.observation_space = _observation_space(obs_stack)
         self.action_space = spaces.Discrete(len(ACTION_TURNS_DEG))
-        self._core = _Core(1, scenario, max_episode_steps, collision_terminates, progress_scale)
+        self._core = _Core(1, scenario, max_episode_steps, collision_terminates, progress_scale, obs_stack)
         self._trail: list[np.ndarray] = []
 
     def reset(self, *, seed=None, options=None):
@@ -93,6 +100,7 @@ class PathPlanningEnv(gymnasium.Env):
         options = options or {}
         self._core.reset([0], [options.get("map_seed")], [options.get("map")])
         obs, clearance = self._core.sense()
+        obs = self._core.stacked(obs, np.ones(1, dtype=bool))
         self._trail = [self.position]
         info = {"map_seed": self.map_seed, "position": self.position, "clearance": float(clearance[0])}
         return obs[0], info
@@ -158,8 +166,9 @@ class PathPlanningVectorEnv(VectorEnv):
         collision_terminates: bool = True,
         progress_scale: float | np.ndarray = REWARD_PROGRESS_SCALE,
         render_mode: str | None = None,
+        obs_stack: int = 1,
     ):
-        _check_kwargs(scenario, max_episode_steps, render_mode, self.metadata["render_modes"])
+        _check_kwargs(scenario, max_episode_steps, render_mode, self.metadata["render_modes"], obs_stack)
         scales = np.asarray(progress_scale, np.float64)
         if scales.ndim > 1 or (scales.ndim == 1 and len(scales) != int(num_envs)):
             raise ValueError(f"progress_scale must be a number or {int(num_envs)} numbers, got {scales}")
@@ -167,11 +176,13 @@ class PathPlanningVectorEnv(VectorEnv):
         self.scenario = scenario
         self.render_mode = render_mode
         self.robot_radius = ROBOT_RADIUS
-        self.single_observation_space = _observation_space()
+        self.single_observation_space = _observation_space(obs_stack)
         self.single_action_space = spaces.Discrete(len(ACTION_TURNS_DEG))
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._core = _Core(self.num_envs, scenario, max_episode_steps, collision_terminates, progress_scale)
+        self._core = _Core(
+            self.num_envs, scenario, max_episode_steps, collision_terminates, progress_scale, obs_stack
+        )
 
     def reset(self, *, seed=None, options=None):
         n, core = self.num_envs, self._core
@@ -190,6 +201,7 @@ class PathPlanningVectorEnv(VectorEnv):
                 raise ValueError(f"options[{key!r}] needs {n} entries, got {len(value)}")
         core.reset(list(range(n)), None if map_seeds is None else [int(k) for k in map_seeds], maps)
         obs, clearance = core.sense()
+        obs = core.stacked(obs, np.ones(n, dtype=bool))
         return obs, {"map_seed": core.map_seeds.copy(), "position": core.positions, "clearance": clearance}
 
     def step(self, actions):

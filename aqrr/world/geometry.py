@@ -137,9 +137,9 @@ def segment_distance(ax, ay, bx, by, cx, cy, dx, dy):
         if 0.0 <= s <= 1.0 and 0.0 <= u <= 1.0:
             return 0.0
     best = math.inf
-    for px, py, qx, qy, vx, vy in (
-        (ax, ay, cx, cy, e2x, e2y), (bx, by, cx, cy, e2x, e2y), (cx, cy, ax, ay, e1x, e1y), (dx, dy, ax, ay, e1x, e1y)
-    ):  # fmt: skip
+    ends = ((ax, ay, cx, cy, e2x, e2y), (bx, by, cx, cy, e2x, e2y), (cx, cy, ax, ay, e1x, e1y),
+            (dx, dy, ax, ay, e1x, e1y))  # fmt: skip
+    for px, py, qx, qy, vx, vy in ends:  # each end point against the other segment (from q along v)
         vv = vx * vx + vy * vy
         f = 0.0 if vv == 0.0 else np.minimum(np.maximum(((px - qx) * vx + (py - qy) * vy) / vv, 0.0), 1.0)
         best = np.minimum(best, math.hypot(px - qx - f * vx, py - qy - f * vy))

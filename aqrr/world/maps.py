@@ -14,7 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from aqrr.errors import ConfigError
-from aqrr.world.geometry import WORLD_SIZE, kernel, path_exists, patrol_offset, segment_distance, shortest_path
+from aqrr.world.geometry import (
+    WORLD_SIZE,
+    kernel,
+    path_exists,
+    patrol_offset,
+    segment_distance,
+    shortest_path,
+)
 
 ROBOT_RADIUS = 0.3
 MAX_OBSTACLES = 7
@@ -56,7 +63,7 @@ class Map:
     heading: float  # initial heading, radians, counter-clockwise from +x
     motion: np.ndarray | None = None
     """(n, 5) rows (ux, uy, length, speed, phase), one per circle, speed 0 for a still one (see
-    aqrr.world.geometry.patrol_offset); None: every circle is still. ``obstacles`` are the circles at step 0."""
+    aqrr.world.geometry.patrol_offset); None: all are still. ``obstacles`` are the circles at step 0."""
 
     def obstacles_at(self, t: float) -> np.ndarray:
         """The circles at time t (steps since the episode began)."""
@@ -255,7 +262,7 @@ class Motion:
 
     def __post_init__(self):
         if self.model not in MOTION_MODELS:
-            raise ConfigError(f"unknown motion model {self.model!r}; choose one of: {', '.join(MOTION_MODELS)}")
+            raise ConfigError(f"unknown motion {self.model!r}; choose one of: {', '.join(MOTION_MODELS)}")
         if not 0.0 < self.share <= 1.0:
             raise ConfigError(f"motion share must lie in (0, 1], got {self.share}")
         if not 0.0 < self.speed[0] <= self.speed[1]:
