@@ -120,19 +120,17 @@ class _Core:
         self.needs_reset = np.zeros(n, dtype=bool)
         self.obs_stack = int(obs_stack)
         self.history = np.zeros((n, self.obs_stack, OBS_DIM), dtype=np.float32)  # oldest first
+        self.moving, self._move_kernel = False, _move_kernel
         if get_scenario(scenario).moving:
             self._add_motion_rows()
         self._bind()
-
-    @property
-    def moving(self) -> bool:
-        return len(self.table) == _ROWS_MOVING
 
     def _add_motion_rows(self) -> None:
         """Give the table the motion rows (all circles still), on the first moving map of a still core."""
         rows = np.zeros((_ROWS_MOVING - _ROWS, self.n))
         rows[: 2 * _M] = self.table[: 2 * _M]
         self.table = np.concatenate([self.table, rows])
+        self.moving, self._move_kernel = True, _move_moving_kernel
         self._bind()
 
     def _bind(self) -> None:
@@ -179,6 +177,7 @@ class _Core:
         for j, i in enumerate(idx):
             forced = None if map_seeds is None else map_seeds[j]
             m = None if maps is None else maps[j]
+            given = m is not None
             if m is not None or not sc.draws_map_seeds:
                 seed = -1
             elif forced is None or forced < 0:
@@ -190,9 +189,11 @@ class _Core:
             if len(circles) > _M:  # checked for every map before any is written
                 raise ValueError(f"a map may hold at most {MAX_OBSTACLES} obstacles, got {len(circles)}")
             start, goal = np.asarray(m.start, dtype=float), np.asarray(m.goal, dtype=float)
-            motion = _checked_motion(getattr(m, "motion", None), len(circles))
+            # A scenario's maps are valid by construction; a given one is checked.
+            motion = getattr(m, "motion", None)
+            motion = _checked_motion(motion, len(circles)) if given else motion
             chosen.append((i, seed, circles, start, goal, float(m.heading), motion))
-        if not self.moving and any(c[-1] is not None for c in chosen):
+        if not self.moving and any(c[-1] is not None for c in chosen):  # a moving map on a still core
             self._add_motion_rows()
         for i, seed, circles, start, goal, heading, motion in chosen:
             _write_map(self.table, i, circles, start, goal, heading)
@@ -229,7 +230,8 @@ class _Core:
         if np.count_nonzero(auto):
             self.reset(np.flatnonzero(auto).tolist())
         obs, clearance = self.sense()
-        obs = self.stacked(obs, auto)
+        if self.obs_stack > 1:
+            obs = self.stacked(obs, auto)
 
         rewards, flags = np.empty((5, self.n)), np.empty((5, self.n), dtype=bool)
         _reward_kernel(
@@ -257,7 +259,7 @@ class _Core:
         """Turn, then move unless the swept disc collides. Returns the collision flags and the distance to
         the goal before the move."""
         collision, d_prev = np.empty(self.n, dtype=bool), np.empty(self.n)
-        (_move_moving_kernel if self.moving else _move_kernel)(self.table, actions, _TURNS, collision, d_prev)
+        self._move_kernel(self.table, actions, _TURNS, collision, d_prev)
         return collision, d_prev
 
     # --- views -------------------------------------------------------------------------------------------

@@ -253,7 +253,8 @@ class Motion:
     model: str = "patrol"
     """'patrol': back and forth along a straight segment at a constant speed (the only model so far)."""
     share: float = 0.5
-    """Of a map's circles, the share that moves: round(share x n), at least one (a random subset)."""
+    """Of a map's circles, the share that moves: round(share x n), at least one (circles are tried in a
+    random order; one whose patrol does not fit stays still)."""
     speed: tuple[float, float] = (0.05, 0.3)
     """m per step, uniform in this range (the robot moves STEP_LENGTH = 0.4)."""
     length: tuple[float, float] = (2.0, 5.0)
@@ -334,41 +335,39 @@ def motion_fits(circles, motion, start, goal):
 
 @kernel
 def _motion_candidate(u, circles, start, goal, share, speed, length, out):
-    """A motion for the circles from the uniforms u [MOTION_DRAWS] into out [n, 5], or False when a moving
-    circle finds no patrol that fits in MOTION_TRIES draws (the map is then redrawn).
+    """A motion for the circles from the uniforms u [MOTION_DRAWS] into out [n, 5], or False when fewer
+    than round(share x n) circles (at least one) find a patrol that fits (the map is then redrawn).
 
-    The round(share x n) circles with the smallest u[j] move (at least one). In index order, each moving
-    circle draws (direction, length, speed, phase) from u[MAX_OBSTACLES + 4 (MOTION_TRIES j + k):][:4] for
-    tries k = 0, 1, ... until its patrol fits beside the circles before it (their patrols) and after it
-    (still until their turn, so a fit then is checked against this patrol)."""
+    Circles are tried in the order of u[j] (a random order), until that many move. Circle j draws
+    (direction, length, speed, phase) from u[MAX_OBSTACLES + 4 (MOTION_TRIES j + k):][:4], tries k = 0, 1,
+    ..., until its patrol fits beside the others as they are then (the patrols placed before it, the other
+    circles still, each of which is checked against it in its turn); after MOTION_TRIES it stays still."""
     n = len(circles)
     moving = max(1, int(share * n + 0.5))
+    order = np.argsort(u[:n])
     out[:, :] = 0.0
-    for j in range(n):
-        rank = 0
-        for q in range(n):
-            rank += u[q] < u[j]
-        if rank >= moving:
-            continue
-        fits = False
+    placed = 0
+    for j in order:
         for k in range(MOTION_TRIES):
             at = MAX_OBSTACLES + 4 * (MOTION_TRIES * j + k)
             angle = 2.0 * math.pi * u[at]
             seg = length[0] + (length[1] - length[0]) * u[at + 1]
             out[j, 0], out[j, 1], out[j, 2] = math.cos(angle), math.sin(angle), seg
             out[j, 3], out[j, 4] = speed[0] + (speed[1] - speed[0]) * u[at + 2], 2.0 * seg * u[at + 3]
-            if _patrol_fits(circles, out[:n], start, goal, j):
-                fits = True
+            if _patrol_fits(circles, out, start, goal, j):
+                placed += 1
                 break
-        if not fits:
-            return False
-    return True
+            out[j, :] = 0.0
+        if placed == moving:
+            return True
+    return False
 
 
 def moving_random_map(map_seed: int | None, motion: Motion = MOVING_RANDOM_MOTION) -> Map:
     """The moving random map of ``map_seed``: a random map under the random rules whose circles move as
-    ``motion`` says; a candidate whose moving circles would sweep over the start or the goal, or come
-    within MIN_GAP of another circle or a wall, is redrawn (a pure function of the seed)."""
+    ``motion`` says. A patrol that would sweep over the start or the goal, or come within MIN_GAP of another
+    circle's or a wall, is drawn again (MOTION_TRIES times, then another circle is tried); a map where too
+    few circles find one is redrawn. A pure function of the seed."""
     if map_seed is None or int(map_seed) < 0:
         raise ValueError("a moving random map needs an integer map_seed >= 0")
     return _moving_random_map(int(map_seed), motion)
@@ -376,7 +375,7 @@ def moving_random_map(map_seed: int | None, motion: Motion = MOVING_RANDOM_MOTIO
 
 @functools.lru_cache(maxsize=16384)
 def _moving_random_map(map_seed: int, motion: Motion) -> Map:
-    first = 2 + 3 * CIRCLE_BATCH + 4 * POINT_BATCH + MOTION_DRAWS
+    first = 2 * (2 + 3 * CIRCLE_BATCH + 4 * POINT_BATCH + MOTION_DRAWS)  # room for a redraw
     return _draw_random_map(map_seed, first, motion=motion)
 
 
