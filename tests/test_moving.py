@@ -15,6 +15,7 @@ from aqrr.world import dynamics as D
 from aqrr.world import env as E
 from aqrr.world import geometry as g
 from aqrr.world import maps
+from aqrr.world import motion as mo
 from aqrr.world.maps import ROBOT_RADIUS, Map
 from aqrr.world.scenarios import SCENARIOS, make_map
 from aqrr.world.timed import time_aware_path
@@ -46,7 +47,7 @@ def test_a_circle_that_crosses_the_robots_path_mid_step_collides():
     assert math.hypot(0.2, 0.45) > 0.4  # clear at the step's start ...
     p0, p1 = np.array([START]), np.array([[5.4, 12.5]])
     assert not g.swept_collision(p0, p1, np.array([[circle]]), ROBOT_RADIUS)[0]  # ... and frozen there
-    assert g.moving_hit(5.0, 12.5, 0.4, 0.0, 5.2, 12.95, *patrol, 0.0, 0.4**2)
+    assert mo.moving_hit(5.0, 12.5, 0.4, 0.0, 5.2, 12.95, *patrol, 0.0, 0.4**2)
     env = env_on(moving_map([circle, FAR[0]], [patrol, FAR[1]]))
     _, r, term, _, info = env.step(2)
     assert info["collision"] and term and r == pytest.approx(-1.1)
@@ -58,7 +59,7 @@ def test_a_circle_that_passes_behind_the_robot_does_not_collide():
     # The circle crosses the robot's line at x = 4.5, behind it, at tau = 2/3. Relative to it the robot goes
     # from (0.5, -0.2) by (0.4, 0.3), moving away all step: closest at the start, 0.539 m > 0.4.
     circle, patrol = [4.5, 12.7, 0.1], [0.0, -1.0, 5.0, 0.3, 0.0]
-    assert not g.moving_hit(5.0, 12.5, 0.4, 0.0, 4.5, 12.7, *patrol, 0.0, 0.4**2)
+    assert not mo.moving_hit(5.0, 12.5, 0.4, 0.0, 4.5, 12.7, *patrol, 0.0, 0.4**2)
     env = env_on(moving_map([circle, FAR[0]], [patrol, FAR[1]]))
     _, _, term, _, info = env.step(2)
     assert not info["collision"] and not term
@@ -71,10 +72,10 @@ def test_a_reversal_within_the_step_is_followed():
     # at either end of the step, which is what makes it touch.
     reach2 = 0.5**2
     # Circle 0.05 from its end, speed 0.1: it goes out 0.05 and back 0.05. Robot still (a zero move).
-    hit = g.moving_hit(10.0, 10.0, 0.0, 0.0, 10.0, 9.46, 0.0, 1.0, 2.0, 0.1, 1.95, 0.0, reach2)
+    hit = mo.moving_hit(10.0, 10.0, 0.0, 0.0, 10.0, 9.46, 0.0, 1.0, 2.0, 0.1, 1.95, 0.0, reach2)
     assert hit  # at tau = 0.5 the circle is at y 9.51, 0.49 m away
-    assert not g.moving_hit(10.0, 10.0, 0.0, 0.0, 10.0, 9.44, 0.0, 1.0, 2.0, 0.1, 1.95, 0.0, reach2)
-    assert g.patrol_offset(2.0, 0.1, 1.95, 1.0) == pytest.approx(0.0, abs=1e-12)  # back where it began
+    assert not mo.moving_hit(10.0, 10.0, 0.0, 0.0, 10.0, 9.44, 0.0, 1.0, 2.0, 0.1, 1.95, 0.0, reach2)
+    assert mo.patrol_offset(2.0, 0.1, 1.95, 1.0) == pytest.approx(0.0, abs=1e-12)  # back where it began
 
 
 # --- the patrol ------------------------------------------------------------------------------------------
@@ -338,4 +339,4 @@ def test_the_time_aware_path_waits_or_detours_for_a_crossing_circle():
     r, patrol = crossing.obstacles[0, 2], crossing.motion[0]
     for t, (p, v) in enumerate(zip(path[:-1], moves, strict=True)):
         c = crossing.obstacles_at(t)[0]
-        assert not g.moving_hit(*p, *v, c[0], c[1], *patrol, float(t), (r + ROBOT_RADIUS) ** 2)
+        assert not mo.moving_hit(*p, *v, c[0], c[1], *patrol, float(t), (r + ROBOT_RADIUS) ** 2)

@@ -10,8 +10,9 @@ import math
 import numpy as np
 from gymnasium import spaces
 
-from aqrr.world.geometry import WORLD_SIZE, kernel, moving_hit, patrol_offset, ray_length, swept_hit
+from aqrr.world.geometry import WORLD_SIZE, kernel, ray_length, swept_hit
 from aqrr.world.maps import MAX_OBSTACLES, PAD_ROW, ROBOT_RADIUS
+from aqrr.world.motion import moving_hit, patrol_offset
 from aqrr.world.scenarios import scenario as get_scenario
 
 DIAGONAL = WORLD_SIZE * math.sqrt(2.0)
@@ -74,7 +75,7 @@ _R2, _REACH2 = _MAP_ROWS, _MAP_ROWS + _M  # [M] each: r^2 and (r + robot radius)
 _COS, _SIN, _DIST = range(_REACH2 + _M, _REACH2 + _M + 3)
 _ROWS = _DIST + 1
 # A core that runs moving circles has M rows more of each: the centres at step 0 and the patrols
-# (aqrr.world.geometry.patrol_offset). A still core's table stops at _ROWS, so its step and its checkpoints
+# (aqrr.world.motion.patrol_offset). A still core's table stops at _ROWS, so its step and its checkpoints
 # are those of before moving circles existed.
 _X0, _Y0, _UX, _UY, _LEN, _SPEED, _PHASE = (_ROWS + k * _M for k in range(7))
 _ROWS_MOVING = _ROWS + 7 * _M
@@ -323,7 +324,7 @@ def _move_kernel(t, actions, turns, collision, d_prev):
 @kernel
 def _move_moving_kernel(t, actions, turns, collision, d_prev):
     """_move_kernel on a table with motion rows: the swept disc is tested against each circle in the
-    circle's frame over the step (aqrr.world.geometry.moving_hit; a still circle gets the same test as in
+    circle's frame over the step (aqrr.world.motion.moving_hit; a still circle gets the same test as in
     _move_kernel), then every patrolling circle moves to where it is at the step's end."""
     limit = _HALF - ROBOT_RADIUS
     for i in range(t.shape[1]):

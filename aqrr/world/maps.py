@@ -14,14 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from aqrr.errors import ConfigError
-from aqrr.world.geometry import (
-    WORLD_SIZE,
-    kernel,
-    path_exists,
-    patrol_offset,
-    segment_distance,
-    shortest_path,
-)
+from aqrr.world.geometry import WORLD_SIZE, kernel, path_exists, shortest_path
+from aqrr.world.motion import patrol_offset, segment_distance
 
 ROBOT_RADIUS = 0.3
 MAX_OBSTACLES = 7
@@ -63,7 +57,7 @@ class Map:
     heading: float  # initial heading, radians, counter-clockwise from +x
     motion: np.ndarray | None = None
     """(n, 5) rows (ux, uy, length, speed, phase), one per circle, speed 0 for a still one (see
-    aqrr.world.geometry.patrol_offset); None: all are still. ``obstacles`` are the circles at step 0."""
+    aqrr.world.motion.patrol_offset); None: all are still. ``obstacles`` are the circles at step 0."""
 
     def obstacles_at(self, t: float) -> np.ndarray:
         """The circles at time t (steps since the episode began)."""

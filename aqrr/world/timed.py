@@ -7,7 +7,7 @@ The search is approximate (docs/environment.md, "Moving obstacles"): a breadth-f
 waits. A real robot cannot wait, nor turn more than 30 degrees a step; it can circle on the spot, which the
 wait stands in for. States are merged per ``cell`` x ``cell`` square and step (the first to arrive in a
 square keeps its exact position), so the answer can be a little longer than the true optimum of this
-relaxation. Every move is tested exactly (aqrr.world.geometry.moving_hit, as the env does), so the path is
+relaxation. Every move is tested exactly (aqrr.world.motion.moving_hit, as the env does), so the path is
 collision-free. Its length is counted as STEP_LENGTH per step, waits included: the distance a robot that
 always moves travels in that time.
 """
@@ -19,8 +19,9 @@ import math
 import numpy as np
 
 from aqrr.world.dynamics import GOAL_RADIUS, STEP_LENGTH
-from aqrr.world.geometry import WORLD_SIZE, kernel, moving_hit, patrol_offset
+from aqrr.world.geometry import WORLD_SIZE, kernel
 from aqrr.world.maps import ROBOT_RADIUS, Map
+from aqrr.world.motion import moving_hit, patrol_offset
 
 
 @kernel
