@@ -322,6 +322,9 @@ def _evaluate(args) -> None:
         "median_optimality_ratio": None if pd.isna(ratio) else float(ratio),
         "mean_steps": float(t["steps"].mean()),
     }
+    if "time_aware_ratio" in t:  # a moving scenario: the ratio to the time-aware path as well
+        timed = t["time_aware_ratio"].median()
+        summary["median_time_aware_ratio"] = None if pd.isna(timed) else float(timed)
     print(json.dumps(summary, indent=2))
 
 

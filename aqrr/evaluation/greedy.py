@@ -23,7 +23,10 @@ EVAL_MAPS = 100
 class EvalResult:
     table: pd.DataFrame
     """One row per (seed, map_seed): seed, map_seed (-1 = fixed map), success, collision, truncated, steps,
-    return, path_length, shortest_path, optimality_ratio (path_length / shortest_path; NaN unless success)."""
+    return, path_length, shortest_path, optimality_ratio (path_length / shortest_path; NaN unless success).
+    On a moving scenario also time_aware_path (aqrr.world.timed.time_aware_path's length; NaN where it finds
+    none) and time_aware_ratio (path_length / time_aware_path; NaN unless success). There shortest_path is the
+    static oracle's on the circles at step 0 and optimality_ratio no lower bound: circles may move away."""
     paths: list[np.ndarray]
     """Robot positions [steps + 1, 2] of each row's rollout, in table order."""
 
@@ -137,4 +140,22 @@ def evaluate(
     )
     ratio = table["path_length"] / table["shortest_path"]
     table["optimality_ratio"] = np.where(table["success"], ratio, math.nan)
+    if sc.moving:  # still scenarios keep exactly the columns above
+        timed = {
+            m: time_aware_length(sc.map(None if m < 0 else m), radius, max_steps)
+            for m in dict.fromkeys(map_list)
+        }
+        table["time_aware_path"] = [timed[m] for m in np.tile(map_list, E)]
+        ratio = table["path_length"] / table["time_aware_path"]
+        table["time_aware_ratio"] = np.where(table["success"], ratio, math.nan)
     return EvalResult(table, paths)
+
+
+def time_aware_length(the_map, radius: float, max_steps: int) -> float:
+    """The length of the time-aware path on a moving map (STEP_LENGTH a step, waits included), or NaN where
+    none reaches the goal within max_steps; about 1.5 s a map, so evaluate computes it once per map."""
+    from aqrr.world import timed
+    from aqrr.world.dynamics import STEP_LENGTH
+
+    steps, _ = timed.time_aware_path(the_map, clearance=radius, max_steps=max_steps)
+    return STEP_LENGTH * steps if steps >= 0 else math.nan
