@@ -4,10 +4,11 @@ once per map) and the recording's circles on the timeline, read back from what t
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
-from aqrr.evaluation import greedy
+from aqrr.evaluation import greedy, recording
 from aqrr.world import timed
 from aqrr.world.dynamics import ACTION_TURNS_DEG, GOAL_RADIUS, OBS_DIM, STEP_LENGTH
 from aqrr.world.geometry import shortest_path
@@ -82,3 +83,117 @@ def test_still_scenarios_keep_their_columns():
         "seed", "map_seed", "success", "collision", "truncated", "steps", "return", "path_length",
         "shortest_path", "optimality_ratio",
     ]  # fmt: skip
+
+
+# --- recordings ---------------------------------------------------------------------------------------------
+
+
+def _walk(seed, n, start):
+    rng = np.random.default_rng(seed)
+    return (np.cumsum(rng.normal(0, 0.3, (n, 2)), axis=0) + np.asarray(start)).tolist()
+
+
+def _traces(scenario):
+    maps = [-1, -1] if scenario == "moving_fixed" else [7, 8]
+    out = []
+    for (seed, episode, g0, n), m in zip([(0, 0, 0, 30), (0, 2, 90, 12)], maps, strict=True):
+        the_map = make_map(scenario, None if m < 0 else m)
+        start, goal = the_map.start.tolist(), the_map.goal.tolist()
+        out.append({"seed": seed, "episode": episode, "global_step_start": g0, "map_seed": m, "start": start,
+                    "obstacles": the_map.obstacles_at(1).tolist(), "goal": goal,
+                    "positions": _walk(episode, n, start)})  # fmt: skip
+    return out
+
+
+def _write(tmp_path, scenario, lengths=(10, 25)):
+    maps = [recording.FIXED] if scenario == "moving_fixed" else SCENARIOS[scenario].eval_map_seeds(2)
+    table = pd.DataFrame([{"seed": s, "map_seed": m} for m in maps for s in (1, 0)])  # seeds not in order
+    paths = [np.array(_walk(i, lengths[i % 2], (3, 3))) for i in range(len(table))]
+    traces = _traces(scenario)
+    episodes = pd.DataFrame([{"seed": 0, "episode": e, "return": 1.0, "epsilon": 0.5} for e in range(3)])
+    out = recording.write_recording(tmp_path / "m.rrd", scenario=scenario, variant="aqrr", traces=traces,
+                                    episodes=episodes, eval_table=table, eval_paths=paths)  # fmt: skip
+    return out, table, paths, traces
+
+
+def _circles(m, steps):
+    return np.stack([m.obstacles_at(k)[:, :2] for k in range(steps)])
+
+
+@pytest.mark.parametrize("scenario", ["moving_fixed", "moving_random"])
+def test_eval_maps_circles_move_in_step_with_the_greedy_robots(tmp_path, scenario):
+    out, table, paths, _ = _write(tmp_path, scenario)
+    chunks = recording.read_chunks(out)
+    for map_seed in dict.fromkeys(table["map_seed"]):
+        root = recording._eval_root(scenario, map_seed)
+        m = make_map(scenario, None if map_seed == recording.FIXED else map_seed)
+        n, moving = len(m.obstacles), int((m.motion[:, 3] > 0).sum())
+        # The circles at step k are Map.obstacles_at(k), for every step of the longest path on the map.
+        got = recording.read_positions(out, f"{root}/map/obstacles").reshape(-1, n, 2)
+        np.testing.assert_allclose(got, _circles(m, 25), rtol=1e-6)
+        assert not np.allclose(got[0], got[-1])  # they do move
+        radii = [r for b in chunks[f"/{root}/map/obstacles"] if "Points2D:radii" in b.schema.names
+                 for r in b.column("Points2D:radii").to_pylist()]  # fmt: skip
+        np.testing.assert_allclose(radii, [m.obstacles[:, 2]], rtol=1e-6)  # static, once
+        assert len(recording.read_strips(out, f"{root}/map/patrols")) == moving > 0
+        # Every seed's robot at step k, in seed order; the one whose path ended stays at its end.
+        rows = table.index[table["map_seed"] == map_seed]
+        by_seed = {int(table["seed"][i]): paths[i] for i in rows}
+        robots = recording.read_positions(out, f"{root}/robots").reshape(-1, 2, 2)
+        k = np.arange(25)
+        for s in (0, 1):
+            p = by_seed[s]
+            np.testing.assert_allclose(robots[:, s], p[np.minimum(k, len(p) - 1)], rtol=1e-6)
+            (strip,) = recording.read_strips(out, f"{root}/seed_{s:03d}")  # the whole path, as before
+            np.testing.assert_allclose(strip, p, rtol=1e-6)
+
+
+@pytest.mark.parametrize("scenario", ["moving_fixed", "moving_random"])
+def test_traced_episodes_circles_on_the_timeline(tmp_path, scenario):
+    out, _, _, traces = _write(tmp_path, scenario)
+    if scenario == "moving_fixed":  # one shared map, on the step timeline, for the longest traced episode
+        m = make_map(scenario)
+        got = recording.read_positions(out, "train/map/obstacles").reshape(-1, len(m.obstacles), 2)
+        np.testing.assert_allclose(got, _circles(m, 30), rtol=1e-6)
+        return
+    for t in traces:  # each episode's own map, at its steps on all three timelines, as its robot
+        m = make_map(scenario, t["map_seed"])
+        entity = f"train/seed_{t['seed']:03d}/episode_{t['episode']:03d}/map/obstacles"
+        want = _circles(m, len(t["positions"]))
+        for timeline in recording.TIMELINES:
+            got = recording.read_positions(out, entity, timeline).reshape(want.shape)
+            np.testing.assert_allclose(got, want, rtol=1e-6)
+        chunks = recording.read_chunks(out)
+        (steps,) = [
+            b.column("global_step").to_pylist()
+            for b in chunks["/" + entity]
+            if "global_step" in b.schema.names
+        ]
+        assert steps == list(t["global_step_start"] + np.arange(len(t["positions"])))
+
+
+def test_moving_blueprint_is_the_still_one_on_the_step_timeline(tmp_path):
+    from tests.test_recording import Layout
+
+    out, _, _, _ = _write(tmp_path, "moving_random")
+    lay = Layout(out)
+    maps, _ = lay.children(lay.root)
+    assert lay.kind(lay.root) == "horizontal" and lay.kind(maps) == "tabs"
+    held_out = SCENARIOS["moving_random"].eval_map_seeds(2)
+    views = [lay.contents(v) for v in lay.views(maps)]
+    assert views[:2] == [f"/eval/map_{m}/**" for m in held_out] and len(views) == 4  # + 2 traced episodes
+    assert lay.bp["/time_panel"]["TimePanelBlueprint:timeline"] == "step"
+    (text,) = recording.read_chunks(out)["/about"][0].column("TextDocument:text").to_pylist()[0]
+    assert "Moving circles" in text and "`step`" in text
+
+
+def test_a_still_recording_has_no_moving_entities(tmp_path):
+    m = make_map("fixed")
+    table = pd.DataFrame([{"seed": 0, "map_seed": recording.FIXED}])
+    out = recording.write_recording(tmp_path / "s.rrd", scenario="fixed", variant="aqrr", traces=[],
+                                    episodes=pd.DataFrame(), eval_table=table,
+                                    eval_paths=[np.array([m.start, m.start + 0.4])])  # fmt: skip
+    chunks = recording.read_chunks(out)
+    assert "/eval/map_fixed/robots" not in chunks and "/eval/map_fixed/map/patrols" not in chunks
+    assert all("step" not in b.schema.names for b in chunks["/eval/map_fixed/map/obstacles"])  # static
+    assert recording.read_blueprint(out)["/time_panel"]["TimePanelBlueprint:timeline"] == "episode"

@@ -16,6 +16,14 @@ Entity layout of a train stage's recording (``write_recording``):
     curves/return/seeds/seed_000                     each seed's return (hidden by the blueprint)
     curves/epsilon                                   the exploration rate per episode
 
+On a moving scenario (``Scenario.moving``) the maps' circles are time-varying: ``.../map/obstacles`` holds
+their centres at each step (``Map.obstacles_at(step)``; radii and colour static), ``.../map/patrols`` the
+static patrol segments, and each evaluation map gains ``eval/map_<seed>/robots``, every seed's greedy robot
+at each step (a finished one stays where it ended), so that the paths play in step with the circles. The
+evaluation maps' circles and robots are on the ``step`` timeline; a traced episode's circles on its own
+map are on all three timelines, as its robot; a one-map scenario's shared ``train/map`` on ``step``. The
+time panel then opens on ``step``. A still scenario's recording is as above, unchanged.
+
 Greedy paths are drawn in the variant's colour (``variants.color``, as in the report's figures), training
 trajectories in a lighter tint of it. Each traced episode has its own entity path, so a dataframe view
 indexed by ``step`` never collapses two episodes onto one row. The point per step plus one strip per
@@ -48,6 +56,8 @@ FALLBACK_COLOR = "0.3"  # a variant the registry does not know
 GREEDY_WIDTH = 0.06  # line radii in metres
 TRAIN_WIDTH = 0.05
 TIMELINES = ("episode", "step", "global_step")
+PATROL_COLOR = [200, 200, 200]  # a moving circle's patrol segment
+PATROL_WIDTH = 0.04
 
 # 2D views draw +y downward; the report's figures draw it upward. Mirroring y about the world's middle on
 # each spatial root keeps the logged coordinates the world's own (what a hover or a read-back shows) and
@@ -97,22 +107,66 @@ def log_map(rec: rr.RecordingStream, root: str, obstacles, start, goal) -> None:
     rec.log(f"{root}/goal", rr.Points2D([goal], radii=0.4, colors=GOAL_COLOR), static=True)
 
 
-def _log_trace(rec: rr.RecordingStream, trace: dict, with_map: bool, rgb: list[int]) -> str:
+def log_moving_map(
+    rec: rr.RecordingStream, root: str, m, steps: int, indexes: Callable | None = None
+) -> None:
+    """A moving map ``m``: start, goal and patrol segments static, the circles at steps 0 .. steps - 1 (at
+    step k ``m.obstacles_at(k)``) on the timelines ``indexes(np.arange(steps))`` gives (default: step)."""
+    obstacles = np.asarray(m.obstacles, dtype=float).reshape(-1, 3)
+    n, k = len(obstacles), np.arange(max(int(steps), 1))
+    rec.log(f"{root}/start", rr.Points2D([m.start], radii=0.4, colors=START_COLOR), static=True)
+    rec.log(f"{root}/goal", rr.Points2D([m.goal], radii=0.4, colors=GOAL_COLOR), static=True)
+    ends = [_patrol_segment(obstacles[j], row) for j, row in enumerate(m.motion) if row[3] > 0.0]
+    if ends:
+        rec.log(
+            f"{root}/patrols", rr.LineStrips2D(ends, colors=PATROL_COLOR, radii=PATROL_WIDTH), static=True
+        )
+    rec.log(
+        f"{root}/obstacles",
+        rr.Points2D.from_fields(radii=obstacles[:, 2], colors=OBSTACLE_COLOR),
+        static=True,
+    )
+    centres = np.stack([np.asarray(m.obstacles_at(int(t)), dtype=float)[:, :2] for t in k])  # [T, n, 2]
+    rec.send_columns(
+        f"{root}/obstacles",
+        indexes=indexes(k) if indexes else [rr.TimeColumn("step", sequence=k)],
+        columns=rr.Points2D.columns(positions=centres.reshape(-1, 2)).partition([n] * len(k)),
+    )
+
+
+def _patrol_segment(circle, row) -> np.ndarray:
+    """The two ends of a patrolling circle's segment (aqrr.world.motion: it starts ``phase`` along its
+    out-and-back cycle, at step 0 ``length - |length - phase|`` from the first end)."""
+    ux, uy, length, _, phase = row
+    back = length - abs(length - phase)
+    a = np.array([circle[0] - back * ux, circle[1] - back * uy])
+    return np.array([a, a + length * np.array([ux, uy])])
+
+
+def _trace_indexes(trace: dict) -> Callable:
+    """The timelines of a traced episode's rows at its steps: global_step, episode and step."""
+    g0, episode = int(trace["global_step_start"]), int(trace["episode"])
+    return lambda steps: [
+        rr.TimeColumn("global_step", sequence=g0 + steps),
+        rr.TimeColumn("episode", sequence=np.full(len(steps), episode)),
+        rr.TimeColumn("step", sequence=steps),
+    ]
+
+
+def _log_trace(rec: rr.RecordingStream, trace: dict, with_map, rgb: list[int]) -> str:
+    """One traced episode; ``with_map``: False (the map is logged once elsewhere), True (its still map from
+    the trace), or a moving Map (its circles logged on the episode's timelines)."""
     group = f"train/seed_{trace['seed']:03d}/episode_{trace['episode']:03d}"
-    if with_map:
-        log_map(rec, f"{group}/map", trace["obstacles"], trace["start"], trace["goal"])
     pos = np.asarray(trace["positions"], dtype=float).reshape(-1, 2)
+    if with_map is True:
+        log_map(rec, f"{group}/map", trace["obstacles"], trace["start"], trace["goal"])
+    elif with_map is not False:
+        log_moving_map(rec, f"{group}/map", with_map, len(pos), _trace_indexes(trace))
     steps = np.arange(len(pos))
     g0 = int(trace["global_step_start"])
     rec.log(f"{group}/robot", rr.Points2D.from_fields(radii=0.3, colors=rgb), static=True)
     rec.send_columns(
-        f"{group}/robot",
-        indexes=[
-            rr.TimeColumn("global_step", sequence=g0 + steps),
-            rr.TimeColumn("episode", sequence=np.full(len(pos), int(trace["episode"]))),
-            rr.TimeColumn("step", sequence=steps),
-        ],
-        columns=rr.Points2D.columns(positions=pos),
+        f"{group}/robot", indexes=_trace_indexes(trace)(steps), columns=rr.Points2D.columns(positions=pos)
     )
     rec.set_time("global_step", sequence=g0 + len(pos) - 1)
     rec.set_time("episode", sequence=int(trace["episode"]))
@@ -192,7 +246,7 @@ def _train_blueprint(scenario: str, map_seeds: list[int], traces: Sequence[dict]
     )
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Tabs(*tabs, active_tab=0), side, column_shares=[3, 2]),
-        rrb.TimePanel(timeline="episode", state="collapsed"),
+        rrb.TimePanel(timeline="step" if get_scenario(scenario).moving else "episode", state="collapsed"),
         collapse_panels=True,
     )
 
@@ -219,6 +273,14 @@ y up, metres; start yellow, goal red, obstacles grey.
 
 Timelines: `episode` (the curves; a traced episode appears at its number), `step` (the step within an
 episode: plays a traced episode), `global_step` (steps since the training began).
+""" + (_MOVING_TEXT if sc.moving else "")
+
+
+_MOVING_TEXT = """
+**Moving circles.** The circles patrol their light grey segments; they are logged at every step, so play
+the `step` timeline (the time panel opens on it): the greedy robots of every seed (`eval/.../robots`, one
+dot per seed, which stays where its episode ended) and the traced episodes move in step with them. The
+greedy paths are drawn whole, at every step. The curves are on the `episode` timeline.
 """
 
 
@@ -255,18 +317,28 @@ def write_recording(
     rec.log("train", Y_UP, static=True)
     rec.log("eval", Y_UP, static=True)
 
-    fixed = not get_scenario(scenario).draws_map_seeds  # one map for every episode: logged once
-    if fixed and traces:
+    sc = get_scenario(scenario)
+    fixed = not sc.draws_map_seeds  # one map for every episode: logged once
+    if fixed and traces and sc.moving:
+        longest = max(len(t["positions"]) for t in traces)
+        log_moving_map(rec, "train/map", get_map(scenario, None), longest)
+    elif fixed and traces:
         t = traces[0]
         log_map(rec, "train/map", t["obstacles"], t["start"], t["goal"])
     for trace in traces:
-        _log_trace(rec, trace, with_map=not fixed, rgb=rgb)
+        with_map = not fixed and (get_map(scenario, trace["map_seed"]) if sc.moving else True)
+        _log_trace(rec, trace, with_map=with_map, rgb=rgb)
 
     for map_seed in map_seeds:
         root = _eval_root(scenario, map_seed)
         m = get_map(scenario, None if map_seed == FIXED else map_seed)
-        log_map(rec, f"{root}/map", m.obstacles, m.start, m.goal)
-        for i in np.flatnonzero(eval_table["map_seed"].to_numpy() == map_seed):
+        rows = np.flatnonzero(eval_table["map_seed"].to_numpy() == map_seed)
+        if sc.moving:
+            log_moving_map(rec, f"{root}/map", m, max(len(eval_paths[i]) for i in rows))
+            _log_robots(rec, f"{root}/robots", eval_table, eval_paths, rows, rgb)
+        else:
+            log_map(rec, f"{root}/map", m.obstacles, m.start, m.goal)
+        for i in rows:
             seed = int(eval_table["seed"].iloc[i])
             strip = np.asarray(eval_paths[i], dtype=np.float32)
             rec.log(
@@ -279,6 +351,27 @@ def write_recording(
     rec.flush()
     rec.disconnect()  # finalises the file (writes its footer)
     return path
+
+
+def _log_robots(rec: rr.RecordingStream, entity: str, table: pd.DataFrame, paths, rows, rgb) -> None:
+    """Every seed's greedy robot on one map at each step, in seed order (one that finished stays put)."""
+    rows = sorted(rows, key=lambda i: int(table["seed"].iloc[i]))
+    seeds = [int(table["seed"].iloc[i]) for i in rows]
+    tracks = [np.asarray(paths[i], dtype=float).reshape(-1, 2) for i in rows]
+    k = np.arange(max(len(p) for p in tracks))
+    at = np.stack([p[np.minimum(k, len(p) - 1)] for p in tracks], axis=1)  # [T, seeds, 2]
+    rec.log(
+        entity,
+        rr.Points2D.from_fields(
+            radii=0.3, colors=rgb, labels=[f"seed {s}" for s in seeds], show_labels=False
+        ),
+        static=True,
+    )
+    rec.send_columns(
+        entity,
+        indexes=[rr.TimeColumn("step", sequence=k)],
+        columns=rr.Points2D.columns(positions=at.reshape(-1, 2)).partition([len(rows)] * len(k)),
+    )
 
 
 # --- reading back (used by the tests and handy in a notebook) ------------------------------------------
