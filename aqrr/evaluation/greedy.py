@@ -25,8 +25,10 @@ class EvalResult:
     """One row per (seed, map_seed): seed, map_seed (-1 = fixed map), success, collision, truncated, steps,
     return, path_length, shortest_path, optimality_ratio (path_length / shortest_path; NaN unless success).
     On a moving scenario also time_aware_path (aqrr.world.timed.time_aware_path's length; NaN where it finds
-    none) and time_aware_ratio (path_length / time_aware_path; NaN unless success). There shortest_path is the
-    static oracle's on the circles at step 0 and optimality_ratio no lower bound: circles may move away."""
+    none) and time_aware_ratio (path_length / time_aware_path; NaN unless success; the search merges states
+    per cell, so it can dip a little under 1). There shortest_path is the static oracle's on the circles at
+    step 0, and optimality_ratio no lower bound: circles may move out of the way. Still scenarios: the
+    columns before these only."""
     paths: list[np.ndarray]
     """Robot positions [steps + 1, 2] of each row's rollout, in table order."""
 
