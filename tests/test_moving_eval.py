@@ -1,6 +1,7 @@
 """Moving obstacles in greedy evaluation and in recordings: the evaluation's time-aware columns (computed
 once per map) and the recording's circles on the timeline, read back from what the code returns or logs."""
 
+import json
 import math
 
 import numpy as np
@@ -83,6 +84,25 @@ def test_still_scenarios_keep_their_columns():
         "seed", "map_seed", "success", "collision", "truncated", "steps", "return", "path_length",
         "shortest_path", "optimality_ratio",
     ]  # fmt: skip
+
+
+@pytest.mark.parametrize("scenario", ["moving_fixed", "fixed"])
+def test_evaluate_cli_prints_the_time_aware_ratio_on_a_moving_scenario_only(tmp_path, capsys, scenario):
+    from aqrr.commands.cli import main
+    from aqrr.learning.training import train
+    from aqrr.learning.variants import preset
+
+    small = dict(learning_starts=16, batch_size=8, buffer_size=64, max_episode_steps=30, target_sync=5)
+    train(preset("ddqn").replace(episodes=1, **small), [0], scenario=scenario, out=tmp_path / "run",
+          progress=False)  # fmt: skip
+    assert main(["evaluate", str(tmp_path / "run"), "--out", str(tmp_path / "t.parquet")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    table = pd.read_parquet(tmp_path / "t.parquet")
+    if scenario == "fixed":
+        assert "median_time_aware_ratio" not in summary and "time_aware_path" not in table
+        return
+    # 30 steps are too few for the time-aware path (77 steps) and for a success: NaN, null in the JSON.
+    assert table["time_aware_path"].isna().all() and summary["median_time_aware_ratio"] is None
 
 
 # --- recordings ---------------------------------------------------------------------------------------------
