@@ -217,3 +217,34 @@ def test_a_still_recording_has_no_moving_entities(tmp_path):
     assert "/eval/map_fixed/robots" not in chunks and "/eval/map_fixed/map/patrols" not in chunks
     assert all("step" not in b.schema.names for b in chunks["/eval/map_fixed/map/obstacles"])  # static
     assert recording.read_blueprint(out)["/time_panel"]["TimePanelBlueprint:timeline"] == "episode"
+
+
+def test_report_recording_moves_the_circles_of_a_moving_scenario(tmp_path):
+    from aqrr.study.reproduction import greedy_recording
+
+    maps = SCENARIOS["moving_random"].eval_map_seeds(2)
+    table = pd.DataFrame([{"seed": s, "map_seed": m} for m in maps for s in (1, 0)])
+    runs = {}
+    for v, n in (("ddqn", 12), ("aqrr", 20)):
+        paths = [np.array(_walk(i, n - i % 2, (3, 3))) for i in range(len(table))]
+        runs[("moving_random", v)] = (table, paths)
+    runs[("fixed", "aqrr")] = (
+        pd.DataFrame([{"seed": 0, "map_seed": -1}]),
+        [np.array([[2.0, 2.0], [2.4, 2]])],
+    )
+    out = greedy_recording.write_greedy_paths(tmp_path / "g.rrd", runs)
+    chunks = recording.read_chunks(out)
+    for m in maps:
+        the_map, root = make_map("moving_random", m), f"moving_random/map_{m}"
+        got = recording.read_positions(out, f"{root}/map/obstacles").reshape(-1, len(the_map.obstacles), 2)
+        np.testing.assert_allclose(got, _circles(the_map, 20), rtol=1e-6)  # as long as the longest path
+        for v in ("ddqn", "aqrr"):
+            table_v, paths = runs[("moving_random", v)]
+            by_seed = {int(table_v["seed"][i]): paths[i] for i in table_v.index[table_v["map_seed"] == m]}
+            robots = recording.read_positions(out, f"{root}/{v}/robots").reshape(-1, 2, 2)
+            for s in (0, 1):
+                p = by_seed[s]
+                np.testing.assert_allclose(robots[:, s], p[np.minimum(np.arange(len(robots)), len(p) - 1)])
+    assert all("step" not in b.schema.names for b in chunks["/fixed/map/obstacles"])  # still: static
+    assert "/fixed/aqrr/robots" not in chunks
+    assert recording.read_blueprint(out)["/time_panel"]["TimePanelBlueprint:timeline"] == "step"

@@ -335,7 +335,7 @@ def write_recording(
         rows = np.flatnonzero(eval_table["map_seed"].to_numpy() == map_seed)
         if sc.moving:
             log_moving_map(rec, f"{root}/map", m, max(len(eval_paths[i]) for i in rows))
-            _log_robots(rec, f"{root}/robots", eval_table, eval_paths, rows, rgb)
+            log_robots(rec, f"{root}/robots", eval_table, eval_paths, rows, rgb)
         else:
             log_map(rec, f"{root}/map", m.obstacles, m.start, m.goal)
         for i in rows:
@@ -353,7 +353,7 @@ def write_recording(
     return path
 
 
-def _log_robots(rec: rr.RecordingStream, entity: str, table: pd.DataFrame, paths, rows, rgb) -> None:
+def log_robots(rec: rr.RecordingStream, entity: str, table: pd.DataFrame, paths, rows, rgb) -> None:
     """Every seed's greedy robot on one map at each step, in seed order (one that finished stays put)."""
     rows = sorted(rows, key=lambda i: int(table["seed"].iloc[i]))
     seeds = [int(table["seed"].iloc[i]) for i in rows]

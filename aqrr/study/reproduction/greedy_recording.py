@@ -5,7 +5,9 @@ It holds, per scenario, ``<scenario>/map/...`` and ``<scenario>/<variant>`` for 
 ``<scenario>/map_<seed>/{map/...,<variant>}`` for the first held-out maps of one that draws maps; a variant's
 entity holds one strip per seed, in seed order, labelled with the seed (shown on hover). One entity per seed
 would cost a chunk each: four times the file's size. Maps, colours and the y-up view are drawn as in a train
-stage's recording (`aqrr.evaluation.recording`).
+stage's recording (`aqrr.evaluation.recording`). On a moving scenario the map's circles are logged at every
+step (``log_moving_map``) and each variant's robots at each step under ``<map>/<variant>/robots`` (one dot
+per seed, in seed order), on the ``step`` timeline, which the time panel then shows.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from aqrr.evaluation.recording import (
     Y_UP,
     colour_name,
     log_map,
+    log_moving_map,
+    log_robots,
     map_title,
     map_view,
     new_stream,
@@ -49,6 +53,18 @@ def _maps(runs: Mapping, maps_per_scenario: int) -> dict[str, list[int]]:
     return out
 
 
+def _longest(runs: Mapping, scenario: str, map_seed: int) -> int:
+    """Points in the longest greedy path of any variant on a map."""
+    lengths = [
+        len(paths[i])
+        for (s, _), run in runs.items()
+        if s == scenario
+        for table, paths in [_eval_of(run)]
+        for i in np.flatnonzero(table["map_seed"].to_numpy() == map_seed)
+    ]
+    return max(lengths, default=1)
+
+
 def map_root(scenario: str, map_seed: int) -> str:
     """The entity under which a map and every variant's paths on it lie."""
     return scenario if map_seed == FIXED else f"{scenario}/map_{map_seed}"
@@ -66,7 +82,10 @@ def _blueprint(maps: dict[str, list[int]]) -> rrb.Blueprint:
             rrb.TextDocumentView(origin="/about", name="about this recording"),
             column_shares=[3, 1],
         ),
-        rrb.TimePanel(state="hidden"),  # static paths only: no timeline to show
+        # Static paths only (no timeline to show), unless circles move.
+        rrb.TimePanel(timeline="step", state="collapsed")
+        if any(get_scenario(s).moving for s in maps)
+        else rrb.TimePanel(state="hidden"),
         collapse_panels=True,
     )
 
@@ -124,7 +143,10 @@ def write_greedy_paths(
         for map_seed in seeds:
             root = map_root(scenario, map_seed)
             m = get_map(scenario, None if map_seed == FIXED else map_seed)
-            log_map(rec, f"{root}/map", m.obstacles, m.start, m.goal)
+            if get_scenario(scenario).moving:  # the circles for as long as the longest path on the map
+                log_moving_map(rec, f"{root}/map", m, _longest(runs, scenario, map_seed))
+            else:
+                log_map(rec, f"{root}/map", m.obstacles, m.start, m.goal)
         for (s, variant), run in runs.items():
             if s != scenario:
                 continue
@@ -146,6 +168,11 @@ def write_greedy_paths(
                     ),
                     static=True,
                 )
+                if get_scenario(scenario).moving and rows:
+                    rgb = variant_rgb(variant)
+                    log_robots(
+                        rec, f"{map_root(scenario, map_seed)}/{variant}/robots", table, paths, rows, rgb
+                    )
     rec.flush()
     rec.disconnect()
     return path
