@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="aqrr",
         description="AQRR-DDQN reproduction: train the DDQN family as a batch of seeds, evaluate greedily, "
-        "run grids of trainings on Ray, benchmark, show ddqn solving CartPole-v1. Variants: "
+        "run grids on Ray, benchmark, solve CartPole-v1. Variants: "
         + ", ".join(PRESETS)
         + f"; scenarios: {_scenarios()}. See README.md.",
     )
