@@ -167,10 +167,11 @@ def forest(t: results.Tuning, found: list[results.Comparison]):
 
     p, rules = t.p, t.opt.rules
     fam = [c for c in found if c.kind in results.FAMILY_KINDS]
+    per_panel = max(1, len(fam) // max(1, len(p.family) * len(p.scenarios)))
     fig, axes = plt.subplots(
         len(p.scenarios),
         len(p.family),
-        figsize=(4.2 * len(p.family), 0.5 * len(fam) / max(1, len(p.family)) + 2),
+        figsize=(4.2 * len(p.family), len(p.scenarios) * (0.35 * per_panel + 1.0) + 0.5),
         squeeze=False,
         constrained_layout=True,
     )
@@ -192,9 +193,11 @@ def forest(t: results.Tuning, found: list[results.Comparison]):
             ax.set_yticks(range(len(rows)), names, fontsize=7)
             ax.invert_yaxis()
             ax.set_title(f"{s}: {results.LABELS[measure]}", fontsize=9)
-    fig.suptitle(
-        "tuned against tuned, test seeds: difference [95% CI]; grey: the equivalence margin", fontsize=9
+    title = (
+        "tuned against tuned, test seeds: difference [95% CI]; shaded: the equivalence margin; "
+        "green better, red worse, blue equivalent, grey inconclusive"
     )
+    fig.suptitle(title, fontsize=9)
     return fig
 
 
