@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="aqrr",
         description="AQRR-DDQN reproduction: train the DDQN family as a batch of seeds, evaluate greedily, "
-        "run grids of trainings on Ray, benchmark, show ddqn solving CartPole-v1. Variants: "
+        "run grids on Ray, benchmark, solve CartPole-v1. Variants: "
         + ", ".join(PRESETS)
         + f"; scenarios: {_scenarios()}. See README.md.",
     )
@@ -322,6 +322,9 @@ def _evaluate(args) -> None:
         "median_optimality_ratio": None if pd.isna(ratio) else float(ratio),
         "mean_steps": float(t["steps"].mean()),
     }
+    if "time_aware_ratio" in t:  # a moving scenario: the ratio to the time-aware path as well
+        timed = t["time_aware_ratio"].median()
+        summary["median_time_aware_ratio"] = None if pd.isna(timed) else float(timed)
     print(json.dumps(summary, indent=2))
 
 
