@@ -223,6 +223,11 @@ def test_gymnasium(scenario):
         warnings.filterwarnings("ignore", message=".*alternative render modes.*")
         check_env(gym.make("aqrr/PathPlanning-v0", scenario=scenario, render_mode="rgb_array").unwrapped)
         check_env(E.PathPlanningEnv(scenario=scenario, obs_stack=3))
+    sb3 = pytest.importorskip("stable_baselines3.common.env_checker")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # SB3's checker reports by warnings: clean means none
+        sb3.check_env(E.PathPlanningEnv(scenario=scenario), warn=True)
+        sb3.check_env(E.PathPlanningEnv(scenario=scenario, obs_stack=3), warn=True)
     env = gym.make("aqrr/PathPlanning-v0", scenario=scenario)
     obs, _ = env.reset(seed=0)
     assert obs.shape == (10,) and env.unwrapped.obstacles.shape[1] == 3

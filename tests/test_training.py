@@ -94,16 +94,19 @@ def test_a_seed_trains_the_same_alone_as_in_a_batch(name):
     assert all(torch.equal(p[0], q[1]) for p, q in zip(alone.weights, batch.weights, strict=True))
 
 
-@pytest.mark.parametrize("name", ["ddqn", "aqrr", "ecms_ddqn"])
-def test_resume_after_a_kill_is_identical(tmp_path, name):
+@pytest.mark.parametrize(
+    "name, scenario",
+    [("ddqn", "random"), ("aqrr", "random"), ("ecms_ddqn", "random"), ("aqrr", "moving_random")],
+)
+def test_resume_after_a_kill_is_identical(tmp_path, name, scenario):
     cfg = preset(name).replace(episodes=6, checkpoint_every=2, **SMALL)
-    full = train(cfg, [0, 1, 2], scenario="random", out=tmp_path / "full", progress=False)
+    full = train(cfg, [0, 1, 2], scenario=scenario, out=tmp_path / "full", progress=False)
     with pytest.raises(StoppedEarly):
         train(
-            cfg, [0, 1, 2], scenario="random", out=tmp_path / "cut", progress=False, stop_after_checkpoints=1
+            cfg, [0, 1, 2], scenario=scenario, out=tmp_path / "cut", progress=False, stop_after_checkpoints=1
         )
     assert (tmp_path / "cut" / "checkpoint.pt").exists() and not (tmp_path / "cut" / "metrics.json").exists()
-    resumed = train(cfg, [0, 1, 2], scenario="random", out=tmp_path / "cut", progress=False, resume=True)
+    resumed = train(cfg, [0, 1, 2], scenario=scenario, out=tmp_path / "cut", progress=False, resume=True)
     assert _no_wall(full.episodes).equals(_no_wall(resumed.episodes))
     assert all(torch.equal(p, q) for p, q in zip(full.weights, resumed.weights, strict=True))
     m_full = json.loads((tmp_path / "full" / "metrics.json").read_text())
