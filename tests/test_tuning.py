@@ -268,6 +268,8 @@ def test_the_report_says_the_answer_first_and_the_main_report_quotes_it(tmp_path
     text = path.read_text()
     assert text.index("## The answer") < text.index("## What this means for the paper's claims")
     assert "| fixed | AQRR-DDQN | γ 0.9, lr 0.001 | +3.000 [+3.000, +3.000] (10 pairs): **better** |" in text
+    ddqn_row = next(r for r in text.splitlines() if r.startswith("| fixed | DDQN | γ 0.9"))
+    assert ddqn_row.count("|") == 7 and "(its mean)" in ddqn_row and ddqn_row.endswith("| n/a |")  # no greedy
     line = tuning_headline(out)
     assert line in text and "return +3.00" in line and "(better)" in line
     for f in (

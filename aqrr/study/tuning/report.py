@@ -57,13 +57,13 @@ def answer_table(t: results.Tuning, found: list[results.Comparison]) -> str:
             g, lr = t.chosen[s][m]
             row = [s, _lab(m), _setting(g, lr)]
             for measure in ANSWER_MEASURES:
-                if m == base and measure not in t.tuned(s, m):
-                    row.append("n/a")
-                elif m == base:
-                    row.append(f"{stats.mean_ci(t.tuned(s, m)[measure], **t.opt.boot).fmt(3)} (its mean)")
-                    continue
-                c = _find(found, "against_ddqn", s, m, measure)
-                row.append(_c(c, alpha) if c else "n/a")
+                if m == base:
+                    values = t.tuned(s, m).get(measure)
+                    mean = stats.mean_ci(values, **t.opt.boot).fmt(3) if values is not None else None
+                    row.append(f"{mean} (its mean)" if mean else "n/a")
+                else:
+                    c = _find(found, "against_ddqn", s, m, measure)
+                    row.append(_c(c, alpha) if c else "n/a")
             lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
