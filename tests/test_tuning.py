@@ -252,7 +252,7 @@ def test_the_choice_and_the_comparisons_are_the_hand_made_study_s(tmp_path):
     # optimism: tuning mean 6 + 0.1 * mean(s % 4 over 1000..1003) = 6.15 against the test mean
     test_mean = np.mean([_base(s) + 3.0 for s in p.test_seeds])
     assert results.optimism(t, "fixed", "aqrr").value == pytest.approx(6.15 - test_mean)
-    assert results.stability(t, "fixed", "aqrr") == 0  # 4.15 lies far outside 6.15's CI
+    assert results.stability(results.grid_table(t, "fixed", "aqrr")) == 0  # 4.15 lies far outside 6.15's CI
 
 
 def test_the_report_says_the_answer_first_and_the_main_report_quotes_it(tmp_path):

@@ -298,27 +298,40 @@ def _checked_motion(motion, n: int) -> np.ndarray | None:
 
 
 @kernel
+def _aim(t, i, turn):
+    """Sub-env i turns by ``turn`` (heading kept in [-pi, pi)) and aims a STEP_LENGTH move: its position, the
+    move, and whether the end point leaves [r, 25 - r]^2 (the square is convex, so the end point decides)."""
+    h = t[_HEADING, i] + turn
+    h = np.remainder(h + math.pi, 2.0 * math.pi) - math.pi
+    ch, sh = math.cos(h), math.sin(h)
+    t[_HEADING, i], t[_COS, i], t[_SIN, i] = h, ch, sh
+    px, py = t[_X, i], t[_Y, i]
+    vx, vy = STEP_LENGTH * ch, STEP_LENGTH * sh
+    wall = np.maximum(abs(px + vx - _HALF), abs(py + vy - _HALF)) > _HALF - ROBOT_RADIUS
+    return px, py, vx, vy, wall
+
+
+@kernel
+def _land(t, i, hit, px, py, vx, vy, collision, d_prev):
+    """Sub-env i moves unless it hit, and counts the step; d_prev gets its distance to the goal before."""
+    collision[i] = hit
+    if not hit:
+        px, py = px + vx, py + vy
+        t[_X, i], t[_Y, i] = px, py
+    d_prev[i] = t[_DIST, i]
+    t[_DIST, i] = math.hypot(t[_GOAL_X, i] - px, t[_GOAL_Y, i] - py)
+    t[_STEPS, i] += 1.0
+
+
+@kernel
 def _move_kernel(t, actions, turns, collision, d_prev):
-    """Turn by turns[action] (heading kept in [-pi, pi)), then move STEP_LENGTH unless the swept disc hits an
-    obstacle or the end point leaves [r, 25 - r]^2 (the square is convex, so the end point decides)."""
-    limit = _HALF - ROBOT_RADIUS
+    """Turn by turns[action], then move STEP_LENGTH unless the swept disc hits an obstacle or leaves the
+    square (`_aim`, `_land`)."""
     for i in range(t.shape[1]):
-        h = t[_HEADING, i] + turns[actions[i]]
-        h = np.remainder(h + math.pi, 2.0 * math.pi) - math.pi
-        ch, sh = math.cos(h), math.sin(h)
-        t[_HEADING, i], t[_COS, i], t[_SIN, i] = h, ch, sh
-        px, py = t[_X, i], t[_Y, i]
-        vx, vy = STEP_LENGTH * ch, STEP_LENGTH * sh
-        ex, ey = px + vx, py + vy
-        hit = np.maximum(abs(ex - _HALF), abs(ey - _HALF)) > limit
+        px, py, vx, vy, hit = _aim(t, i, turns[actions[i]])
         for j in range(_M):
             hit |= swept_hit(px, py, vx, vy, t[j, i], t[_M + j, i], t[_REACH2 + j, i])
-        collision[i] = hit
-        if not hit:
-            t[_X, i], t[_Y, i] = px, py = ex, ey
-        d_prev[i] = t[_DIST, i]
-        t[_DIST, i] = math.hypot(t[_GOAL_X, i] - px, t[_GOAL_Y, i] - py)
-        t[_STEPS, i] += 1.0
+        _land(t, i, hit, px, py, vx, vy, collision, d_prev)
 
 
 @kernel
@@ -326,32 +339,19 @@ def _move_moving_kernel(t, actions, turns, collision, d_prev):
     """_move_kernel on a table with motion rows: the swept disc is tested against each circle in the
     circle's frame over the step (aqrr.world.motion.moving_hit; a still circle gets the same test as in
     _move_kernel), then every patrolling circle moves to where it is at the step's end."""
-    limit = _HALF - ROBOT_RADIUS
     for i in range(t.shape[1]):
-        h = t[_HEADING, i] + turns[actions[i]]
-        h = np.remainder(h + math.pi, 2.0 * math.pi) - math.pi
-        ch, sh = math.cos(h), math.sin(h)
-        t[_HEADING, i], t[_COS, i], t[_SIN, i] = h, ch, sh
-        px, py = t[_X, i], t[_Y, i]
-        vx, vy = STEP_LENGTH * ch, STEP_LENGTH * sh
-        ex, ey = px + vx, py + vy
-        hit = np.maximum(abs(ex - _HALF), abs(ey - _HALF)) > limit
+        px, py, vx, vy, hit = _aim(t, i, turns[actions[i]])
         step = t[_STEPS, i]
         for j in range(_M):
             hit |= moving_hit(
                 px, py, vx, vy, t[j, i], t[_M + j, i], t[_UX + j, i], t[_UY + j, i],
                 t[_LEN + j, i], t[_SPEED + j, i], t[_PHASE + j, i], step, t[_REACH2 + j, i],
             )  # fmt: skip
-        collision[i] = hit
-        if not hit:
-            t[_X, i], t[_Y, i] = px, py = ex, ey
         for j in range(_M):
             if t[_SPEED + j, i] > 0.0:
                 d = patrol_offset(t[_LEN + j, i], t[_SPEED + j, i], t[_PHASE + j, i], step + 1.0)
                 t[j, i], t[_M + j, i] = t[_X0 + j, i] + d * t[_UX + j, i], t[_Y0 + j, i] + d * t[_UY + j, i]
-        d_prev[i] = t[_DIST, i]
-        t[_DIST, i] = math.hypot(t[_GOAL_X, i] - px, t[_GOAL_Y, i] - py)
-        t[_STEPS, i] += 1.0
+        _land(t, i, hit, px, py, vx, vy, collision, d_prev)
 
 
 @kernel

@@ -219,7 +219,7 @@ def choices(t: results.Tuning) -> list[dict]:
                     "tuning": f"{score['mean']:.2f} [{score['low']:.2f}, {score['high']:.2f}]",
                     "protocol_tuning": f"{proto['mean']:.2f} [{proto['low']:.2f}, {proto['high']:.2f}]",
                     "test": f"{float(test.mean()):.2f}",
-                    "within": results.stability(t, s, m),
+                    "within": results.stability(top),
                     "optimism": results.optimism(t, s, m).fmt(2),
                     "protocol_optimism": results.optimism(t, s, m, t.p.protocol).fmt(2),
                 }

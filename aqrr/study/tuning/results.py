@@ -12,6 +12,7 @@ the verdict rules' resamples and carries a Holm correction; every other interval
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -172,8 +173,7 @@ def comparisons(t: Tuning) -> list[Comparison]:
     fam = [i for i, c in enumerate(found) if c.family and not np.isnan(c.p)]
     rules.check_family(len(fam))
     for i, h in zip(fam, paired.holm([found[i].p for i in fam]), strict=True):
-        c = found[i]
-        found[i] = Comparison(c.kind, c.scenario, c.a, c.b, c.measure, c.pair, c.family, c.verdict, c.p, h)
+        found[i] = dataclasses.replace(found[i], holm=h)
     return found
 
 
@@ -203,10 +203,9 @@ def grid_table(t: Tuning, s: str, m: str) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def stability(t: Tuning, s: str, m: str) -> int:
+def stability(df: pd.DataFrame) -> int:
     """Grid cells other than the chosen one whose tuning-seed mean lies inside the chosen one's 95% CI:
-    how many settings the tuning seeds cannot tell from the chosen one."""
-    df = grid_table(t, s, m)
+    how many settings the tuning seeds cannot tell from the chosen one (``df``: `grid_table`'s)."""
     top = df[df["chosen"]].iloc[0]
     others = df[~df["chosen"]]
     return int(((others["mean"] >= top["low"]) & (others["mean"] <= top["high"])).sum())
