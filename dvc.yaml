@@ -74,6 +74,20 @@ stages:
       - runs/random/redist_only
       - runs/random/prio_only
       - runs/random/aqrr
+      - runs/moving_fixed/ddqn
+      - runs/moving_fixed/ms_ddqn
+      - runs/moving_fixed/ecms_ddqn
+      - runs/moving_fixed/avg_only
+      - runs/moving_fixed/redist_only
+      - runs/moving_fixed/prio_only
+      - runs/moving_fixed/aqrr
+      - runs/moving_random/ddqn
+      - runs/moving_random/ms_ddqn
+      - runs/moving_random/ecms_ddqn
+      - runs/moving_random/avg_only
+      - runs/moving_random/redist_only
+      - runs/moving_random/prio_only
+      - runs/moving_random/aqrr
       - runs/fixed/ddqn.ipynb
       - runs/fixed/ms_ddqn.ipynb
       - runs/fixed/ecms_ddqn.ipynb
@@ -88,11 +102,26 @@ stages:
       - runs/random/redist_only.ipynb
       - runs/random/prio_only.ipynb
       - runs/random/aqrr.ipynb
+      - runs/moving_fixed/ddqn.ipynb
+      - runs/moving_fixed/ms_ddqn.ipynb
+      - runs/moving_fixed/ecms_ddqn.ipynb
+      - runs/moving_fixed/avg_only.ipynb
+      - runs/moving_fixed/redist_only.ipynb
+      - runs/moving_fixed/prio_only.ipynb
+      - runs/moving_fixed/aqrr.ipynb
+      - runs/moving_random/ddqn.ipynb
+      - runs/moving_random/ms_ddqn.ipynb
+      - runs/moving_random/ecms_ddqn.ipynb
+      - runs/moving_random/avg_only.ipynb
+      - runs/moving_random/redist_only.ipynb
+      - runs/moving_random/prio_only.ipynb
+      - runs/moving_random/aqrr.ipynb
       # The first section quotes the tuning study's finding in one line.
       - reports/tuning/headline.md
     params:
       - report
       - verdicts
+      - moving
     # reports/ item by item: the sensitivity stage writes reports/sensitivity.md and reports/sensitivity/.
     outs:
       - runs/report.ipynb

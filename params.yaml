@@ -4,7 +4,7 @@
 
 study:
   # The registries' lists (a test holds them equal): the train stages of dvc.yaml are their product.
-  scenarios: [fixed, random]
+  scenarios: [fixed, random, moving_fixed, moving_random]
   variants: [ddqn, ms_ddqn, ecms_ddqn, avg_only, redist_only, prio_only, aqrr]
   seeds: 100          # trainings per (scenario, variant): seeds 0..99 (paper §4.2: 100 trainings)
   episodes: 100       # episodes per training (Table 1: maximum number of iterations)
@@ -66,8 +66,16 @@ verdicts:
     success_return_std: 0.5         # the same for successful episodes only
     greedy_success: 0.05            # five points of greedy success rate
     greedy_optimality: 0.03         # 3% longer than the shortest path
+    greedy_time_ratio: 0.03         # the same 3% against the time-aware path of a moving map
     pct: 5.0                        # a % lead over DDQN, in points: half the paper's claimed AQRR gain (8.33-11.43%)
     pp: 5.0                         # a change of a % lead, in percentage points: the same half
+
+# Moving obstacles (the report's section 7; aqrr/study/reproduction/moving.py): does AQRR-DDQN's lead over DDQN
+# hold when obstacles move? AQRR-DDQN minus DDQN, paired by seed, on every moving scenario of study.scenarios.
+# The declared family, Holm-corrected over these measures x those scenarios: the paper's headline measure, the
+# return every variant earns alike, and the held-out maps' success. The other measures are exploratory.
+moving:
+  family: [average_reward_per_step, average_return, greedy_success]
 
 # The sensitivity study (aqrr/study/sensitivity/questions.py, reports/sensitivity.md): every cell trains seeds 0..seeds-1
 # for `episodes` episodes (the budget question 3x as many), over `config` above, evaluated greedily on

@@ -30,6 +30,7 @@ from IPython.display import Markdown, display
 
 from aqrr.learning import variants
 from aqrr.study.options import Options
+from aqrr.study.reproduction import moving
 from aqrr.study.reproduction.report import write_reproduction_report
 from aqrr.study.verdicts import Rules
 from aqrr.world.scenarios import SCENARIOS, study_scenarios
@@ -41,28 +42,30 @@ last_episodes = 10  # return, steps and reward per step are taken over the last 
 n_resamples = 5000  # bootstrap resamples per interval
 bootstrap_seed = 0
 random_maps_shown = 6  # held-out random maps drawn in the paths figure (the paper's Fig. 10 has six)
-params_file = "params.yaml"  # its `verdicts` section: margins, level, test resamples
+params_file = "params.yaml"  # its `verdicts` (margins, level, test resamples) and `moving` (the family)
 
 # %%
 started = time.time()
+params = yaml.safe_load(Path(params_file).read_text())
 opt = Options(
     last=int(last_episodes),
     n_resamples=int(n_resamples),
     seed=int(bootstrap_seed),
-    rules=Rules.from_params(yaml.safe_load(Path(params_file).read_text())["verdicts"]),
+    rules=Rules.from_params(params["verdicts"]),
     random_maps_shown=int(random_maps_shown),
 )
-readme = write_reproduction_report(runs, out, opt, started=started)
+family = moving.family_from_params(params.get("moving"))
+readme = write_reproduction_report(runs, out, opt, started=started, moving_family=family)
 print(f"wrote {readme} in {time.time() - started:.1f} s")
 
 # %% [markdown]
-# ## Tables 2 and 3 beside the paper, greedy evaluation by detour, and the claims checked
+# ## Tables 2 and 3 beside the paper, greedy evaluation by detour, the claims, the moving obstacles
 
 # %%
 tables = Path(out, "tables")
 names = [SCENARIOS[s].table_name for s in study_scenarios()] + [f"improvement_over_{variants.BASELINE}"]
 # The detour tables exist only where a scenario's greedy evaluation runs on many maps.
-names += ["greedy_by_detour_paired", "claims"]
+names += ["greedy_by_detour_paired", "claims", "moving_leads"]
 for name in names:
     if (tables / f"{name}.md").exists():
         display(Markdown(f"### {name}\n\n" + (tables / f"{name}.md").read_text()))

@@ -198,7 +198,7 @@ def test_the_moving_fixed_map():
 def test_scenario_entries_and_held_out_seeds():
     for name in ("moving_fixed", "moving_random"):
         sc = SCENARIOS[name]
-        assert sc.moving and not sc.in_study
+        assert sc.moving and sc.in_study and not SCENARIOS[sc.still_twin].moving
     assert not SCENARIOS["random"].moving
     held = {name: SCENARIOS[name].eval_map_seeds(10**6) for name in ("random", "blocked", "moving_random")}
     ranges = sorted((s[0], s[-1]) for s in held.values())

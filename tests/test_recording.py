@@ -20,12 +20,16 @@ STUDY = [s for s, sc in SCENARIOS.items() if getattr(sc, "in_study", True)]
 
 
 def _fake_map(scenario, map_seed):
+    """A still scenario's stand-in map; a moving scenario's own (its circles move in the recording)."""
+    if SCENARIOS[scenario].moving:
+        return SCENARIOS[scenario].map(None if map_seed == recording.FIXED else map_seed)
     rng = np.random.default_rng(map_seed)
     return SimpleNamespace(
         obstacles=rng.uniform(1, 20, (5, 3)),
         start=np.array([1.0, 1.0]),
         goal=np.array([24.0, 24.0]),
         heading=0.0,
+        motion=None,
     )
 
 
@@ -284,10 +288,16 @@ def test_greedy_paths_every_variant_on_its_maps(tmp_path):
     assert lay.kind(maps) == "tabs"
     first = lay.active(maps)
     assert first["ViewBlueprint:class_identifier"] == "2D" and lay.contents(first) == f"/{FIXED_NAME}/**"
-    drawn = [lay.contents(v) for v in lay.views(maps)[1:]]
-    assert drawn == [f"/{DRAWN_NAME}/map_{m}/**" for m in held_out]
+    # The other one-map scenarios' maps next, then each drawing scenario's first 6 held-out maps.
+    one_map = [s for s in STUDY if not SCENARIOS[s].draws_map_seeds and s != FIXED_NAME]
+    drawn = [s for s in STUDY if SCENARIOS[s].draws_map_seeds]
+    assert [lay.contents(v) for v in lay.views(maps)[1:]] == [f"/{s}/**" for s in one_map] + [
+        f"/{s}/map_{m}/**" for s in drawn for m in SCENARIOS[s].eval_map_seeds(6)
+    ]
 
 
 def test_greedy_paths_at_study_size_stay_small(tmp_path):
     out = greedy_recording.write_greedy_paths(tmp_path / "g.rrd", _study_eval(), get_map=_fake_map)
-    assert out.stat().st_size <= 5e6
+    # Four scenarios, two of them moving (the robots of 10 seeds a variant at every step): the committed
+    # recording is about two thirds of this stand-in's size, whose paths are longer random walks.
+    assert out.stat().st_size <= 10e6

@@ -21,7 +21,7 @@ from aqrr.learning.rundir import RunDir
 from aqrr.learning.training import train
 from aqrr.learning.variants import VARIANTS, Variant
 from aqrr.world import maps
-from aqrr.world.scenarios import SCENARIOS, Scenario, study_scenarios
+from aqrr.world.scenarios import SCENARIOS, Scenario, moving_scenarios, paper_scenarios, study_scenarios
 
 REPO = Path(__file__).resolve().parent.parent
 SMALL = dict(learning_starts=16, batch_size=8, buffer_size=64, max_episode_steps=40, target_sync=5)
@@ -67,7 +67,11 @@ def test_roles_and_lookups():
     assert [SCENARIOS[s].table_name for s in SCENARIOS] == [
         "table2_fixed", "table3_random", "table_blocked", "table_moving_fixed", "table_moving_random"
     ]  # fmt: skip
-    assert study_scenarios() == ("fixed", "random")  # blocked is the sensitivity study's alone
+    # blocked is the sensitivity study's alone; the moving ones are the main study's, without a paper table.
+    assert study_scenarios() == ("fixed", "random", "moving_fixed", "moving_random")
+    assert paper_scenarios() == ("fixed", "random")
+    assert moving_scenarios() == ("moving_fixed", "moving_random")
+    assert all(SCENARIOS[SCENARIOS[s].still_twin].motion is None for s in moving_scenarios())
     assert SCENARIOS["blocked"].eval_map_seeds(1) == [2**32]
 
 

@@ -261,10 +261,10 @@ def test_a_scenario_and_a_variant_registered_later_appear_in_the_report(tmp_path
     ev = pd.read_csv(out / "tables" / "greedy_evaluation.csv")
     assert list(zip(ev.scenario, ev.variant, strict=True)) == list(study)
     verdicts = pd.read_csv(out / "tables" / "claims.csv").set_index("claim")["verdict"]
-    assert verdicts["maze: AQRR-DDQN has the shortest average time"] == "not testable here"
+    # The paper's claims are checked on the scenarios of its tables only, not on one it never ran.
+    assert not any(c.startswith("maze:") for c in verdicts.index)
     # Two seeds, AQRR-DDQN's reward per step 0.02 above DDQN's on both: every paired resample is above 0.
     assert verdicts["fixed: AQRR-DDQN has the highest average reward per step (Table 2)"] == "supported"
-    assert not any("maze" in c and "paper's figure" in c for c in verdicts.index)
     # Its figures, and README.md showing all of it.
     for name in ("learning_curves", "learning_curves_ablation", "paths"):
         assert (out / "figures" / f"{name}_maze.png").exists()
@@ -275,4 +275,4 @@ def test_a_scenario_and_a_variant_registered_later_appear_in_the_report(tmp_path
     assert "![paths_maze_all_seeds](figures/paths_maze_all_seeds.png)" in text
     assert "held-out random maps (as Fig. 10; training seed 0):\n\n(no data)" in text  # no random runs
     assert "| maze       | wide      |" in text
-    assert "the mean over the three scenarios" in text
+    assert "the mean over the paper's two scenarios" in text

@@ -42,6 +42,17 @@ def test_the_pipeline_lists_every_sweep_and_the_report_reads_them_all():
     assert set(answers.ANSWERS) == set(QUESTIONS)
 
 
+def test_a_question_takes_a_moving_scenario_by_its_name(tmp_path, monkeypatch):
+    import dataclasses
+
+    horizon = dataclasses.replace(QUESTIONS["horizon"], scenarios=("fixed", "moving_random"))
+    monkeypatch.setitem(QUESTIONS, "horizon", horizon)
+    cells = _specs(tmp_path)["horizon"]
+    on_moving = [c for c in cells if c.scenario == "moving_random"]
+    assert len(on_moving) == len(horizon.arms)  # every arm, on its own held-out maps
+    assert all(c.map_seeds()[0] == 2**33 and len(c.map_seeds()) == PARAMS["eval"]["maps"] for c in on_moving)
+
+
 def test_every_sweep_spec_is_valid_and_every_arm_has_exactly_one_cell(tmp_path):
     specs = _specs(tmp_path)
     where = {(sw, c.name): c for sw, cs in specs.items() for c in cs}

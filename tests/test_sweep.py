@@ -302,6 +302,14 @@ def test_an_interrupted_cell_resumes_from_its_checkpoint_and_another_runs_checkp
     assert_same_cell(cell_dir, reference(A))
 
 
+def test_a_cell_on_a_moving_scenario_is_named_and_is_what_train_and_evaluate_give_alone(tmp_path, reference):
+    spec = A | {"name": "ddqn-moving", "scenario": "moving_random", "eval": {"maps": 2}}
+    (cell,) = parse_spec({"cells": [spec]})
+    assert run_cell(cell, tmp_path / "m")["status"] == "ran"
+    assert_same_cell(tmp_path / "m", reference(spec))
+    assert RunDir(tmp_path / "m").read_eval()[0]["time_aware_path"].notna().all()
+
+
 def test_a_cells_files_do_not_depend_on_its_torch_threads(tmp_path, reference):
     """--cpus-per-cell N trains with N threads; the references train with one."""
     (cell,) = parse_spec({"cells": [B]})

@@ -50,6 +50,16 @@ def test_the_tuning_sweep_is_every_method_at_every_grid_cell_on_the_tuning_seeds
     assert len({batch_key(c) for c in cells}) == len(p.scenarios) * len(p.methods)
 
 
+def test_a_moving_scenario_is_tuned_by_naming_it(tmp_path):
+    params = copy.deepcopy(PARAMS)
+    params["tuning"]["scenarios"] = ["moving_fixed", "moving_random"]
+    cells = _load(tmp_path, protocol.tuning_spec(params))
+    assert {c.scenario for c in cells} == {"moving_fixed", "moving_random"}
+    # The moving random maps are evaluated on their own held-out maps; the one moving map on itself.
+    evaluated = {c.scenario: c.map_seeds() for c in cells}
+    assert evaluated["moving_random"][0] == 2**33 and evaluated["moving_fixed"] is None
+
+
 def test_choose_takes_the_highest_mean_and_breaks_ties_by_grid_order():
     p = protocol.from_params(PARAMS)
     scores = {(s, m, g): 1.0 for s in p.scenarios for m in p.methods for g in p.grid()}

@@ -118,6 +118,8 @@ def check(work: Path) -> list[str]:
         "reports/tables/ablation.md",
         "reports/tables/greedy_evaluation.csv",
         "reports/tables/claims.md",
+        "reports/tables/table_moving_random.csv",
+        "reports/tables/moving_leads.md",
         "reports/figures/learning_curves_fixed.png",
         "reports/figures/paths_fixed.png",
         "reports/figures/paths_random.png",

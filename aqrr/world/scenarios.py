@@ -39,6 +39,9 @@ class Scenario:
     motion: maps.Motion | None = None
     """How its circles move (the switches of aqrr.world.maps.Motion, which make_map draws from); None: they
     are still. On a one-map scenario it describes the map's own patrols (tests hold them to it)."""
+    still_twin: str | None = None
+    """A moving scenario's still counterpart: the scenario of the same map rules with every circle still,
+    which the report sets its results against."""
 
     @property
     def moving(self) -> bool:
@@ -94,8 +97,8 @@ SCENARIOS: dict[str, Scenario] = {
             lambda _seed: maps.MOVING_FIXED_MAP,
             draws_map_seeds=False,
             held_out_base=None,
-            in_study=False,
             motion=maps.MOVING_FIXED_MOTION_RULES,
+            still_twin="fixed",
         ),
         Scenario(
             "moving_random",
@@ -103,8 +106,8 @@ SCENARIOS: dict[str, Scenario] = {
             maps.moving_random_map,
             draws_map_seeds=True,
             held_out_base=MOVING_HELD_OUT_BASE,
-            in_study=False,
             motion=maps.MOVING_RANDOM_MOTION,
+            still_twin="random",
         ),
     )
 }
@@ -113,6 +116,16 @@ SCENARIOS: dict[str, Scenario] = {
 def study_scenarios() -> tuple[str, ...]:
     """The main study's scenarios (params.yaml's study.scenarios, the report)."""
     return tuple(n for n, s in SCENARIOS.items() if s.in_study)
+
+
+def paper_scenarios() -> tuple[str, ...]:
+    """The main study's scenarios that reproduce a paper table: the paper's claims are checked on these."""
+    return tuple(n for n in study_scenarios() if SCENARIOS[n].paper_table)
+
+
+def moving_scenarios() -> tuple[str, ...]:
+    """The main study's scenarios whose circles move (the report's moving-obstacles section)."""
+    return tuple(n for n in study_scenarios() if SCENARIOS[n].moving)
 
 
 def scenario(name: str) -> Scenario:

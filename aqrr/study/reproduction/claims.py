@@ -17,7 +17,7 @@ from aqrr.study import paired, stats, verdicts
 from aqrr.study.options import Options
 from aqrr.study.reproduction.tables import count_word, improvement, time_per_training, train_cache
 from aqrr.study.trainings import STREAK
-from aqrr.world.scenarios import SCENARIOS, study_scenarios
+from aqrr.world.scenarios import SCENARIOS, paper_scenarios
 
 VERDICTS = {
     "supported": "every paired 95% CI lies on the paper's side of no effect (for a claimed size, it also "
@@ -143,9 +143,9 @@ def claims(
     cache = train_cache(study, opt)
     improvements = improvement(study, opt) if improvements is None else improvements
     out = []
-    for s in study_scenarios():
+    for s in paper_scenarios():
         out += _method_claims(study, cache, s, opt, evaluation, improvements)
-    for s in study_scenarios():
+    for s in paper_scenarios():
         out += _attribution_claims(study, cache, s, opt)
     df = pd.DataFrame(out, columns=COLUMNS[:6])
     opt.rules.check_family(int(df["p_value"].notna().sum()))

@@ -2,12 +2,13 @@
 obstacles inflated by the robot's radius, `aqrr.world.geometry.shortest_path`, as the evaluation stores it)
 over the straight line from start to goal. A detour of 1 means the straight line is not blocked at all.
 
-Only scenarios whose greedy evaluation runs on many maps (`Scenario.draws_map_seeds`) are split; a one-map
-scenario has a single detour. The maps are binned at `DETOUR_EDGES`; per bin the report gives every
-variant's success rate (per training, CI over trainings) and median optimality ratio (clustered CI, as in
-`tables.greedy_evaluation`), and the method minus the baseline per bin with paired CIs over
-seeds: in success rate, and in the per-training median optimality ratio over the bin's successful episodes
-(a seed where either variant succeeded on none of the bin's maps drops out, and n says so).
+Only still scenarios whose greedy evaluation runs on many maps (`Scenario.draws_map_seeds`) are split; a
+one-map scenario has a single detour, and a moving map's would be that of its circles where they start.
+The maps are binned at `DETOUR_EDGES`; per bin the report gives every variant's success rate (per
+training, CI over trainings) and median optimality ratio (clustered CI, as in `tables.greedy_evaluation`),
+and the method minus the baseline per bin with paired CIs over seeds: in success rate, and in the
+per-training median optimality ratio over the bin's successful episodes (a seed where either variant
+succeeded on none of the bin's maps drops out, and n says so).
 """
 
 from __future__ import annotations
@@ -49,7 +50,8 @@ def detour_bins(detour: pd.Series, edges=DETOUR_EDGES) -> pd.Series:
 
 def _scenario_detours(study, s: str) -> pd.Series | None:
     tabs = [r.eval for (sc, _), r in study.items() if sc == s and r.eval is not None]
-    if not tabs or not SCENARIOS[s].draws_map_seeds:
+    # A moving map's detour would be the still circles' (where they start): not the difficulty it poses.
+    if not tabs or not SCENARIOS[s].draws_map_seeds or SCENARIOS[s].moving:
         return None
     return map_detours(s, pd.concat(tabs)[["map_seed", "shortest_path"]].drop_duplicates("map_seed"))
 

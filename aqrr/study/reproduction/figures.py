@@ -39,6 +39,24 @@ def _eval_path(run, seed: int, map_seed: int):
     return run.eval_paths[int(hit[0])] if len(hit) else None
 
 
+def draw_patrols(ax, m) -> None:
+    """On a moving map, each patrolling circle's segment (dotted) and the circle at both its ends (faint):
+    a still figure draws the circles where they start."""
+    from matplotlib.patches import Circle
+
+    if m.motion is None:
+        return
+    for (x, y, r), (ux, uy, length, speed, phase) in zip(m.obstacles, m.motion, strict=True):
+        if speed == 0.0:
+            continue
+        back = length - abs(length - phase)  # how far from the segment's first end it starts
+        a = np.array([x - back * ux, y - back * uy])
+        b = a + length * np.array([ux, uy])
+        ax.plot([a[0], b[0]], [a[1], b[1]], ":", color="0.3", lw=1)
+        for c in (a, b):
+            ax.add_patch(Circle(tuple(c), r, facecolor="0.6", alpha=0.25, edgecolor="0.4", linestyle=":"))
+
+
 def figure_one_map_paths(study, scenario: str, seed: int = 0):
     """Fig. 7 for a scenario with one map: the paper variants' paths, training `seed` (chosen in advance,
     never the best), plus every seed's path per variant in a second figure."""
@@ -54,6 +72,7 @@ def figure_one_map_paths(study, scenario: str, seed: int = 0):
         {v: p for v, r in runs.items() if (p := _eval_path(r, seed, -1)) is not None},
         title=f"{scenario} map, greedy paths of training seed {seed}",
     )
+    draw_patrols(ax, m)
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
 
@@ -61,6 +80,7 @@ def figure_one_map_paths(study, scenario: str, seed: int = 0):
     fig_all, axes = plt.subplots(rows, 2, figsize=(10, 5 * rows))
     for ax, (v, r) in zip(axes.ravel(), runs.items(), strict=False):
         plot_paths_on_map(ax, m, {}, title=f"{variants.label(v)}: all {len(r.eval_paths)} seeds")
+        draw_patrols(ax, m)
         for p in r.eval_paths:
             ax.plot(p[:, 0], p[:, 1], color=variants.color(v), alpha=0.15, lw=0.8)
     fig_all.tight_layout()
@@ -82,7 +102,9 @@ def figure_map_seed_paths(study, scenario: str, maps_shown: int, seed: int = 0):
     fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 4.5 * rows), squeeze=False)
     for ax, ms in zip(axes.ravel(), map_seeds, strict=False):
         paths = {v: p for v, r in runs.items() if (p := _eval_path(r, seed, ms)) is not None}
-        plot_paths_on_map(ax, SCENARIOS[scenario].map(ms), paths, title=f"map seed {ms}")
+        m = SCENARIOS[scenario].map(ms)
+        plot_paths_on_map(ax, m, paths, title=f"map seed {ms}")
+        draw_patrols(ax, m)
     for ax in axes.ravel()[len(map_seeds) :]:
         ax.set_visible(False)
     axes.ravel()[0].legend(fontsize=7, loc="best")

@@ -7,7 +7,8 @@ entity holds one strip per seed, in seed order, labelled with the seed (shown on
 would cost a chunk each: four times the file's size. Maps, colours and the y-up view are drawn as in a train
 stage's recording (`aqrr.evaluation.recording`). On a moving scenario the map's circles are logged at every
 step (``log_moving_map``) and each variant's robots at each step under ``<map>/<variant>/robots`` (one dot
-per seed, in seed order), on the ``step`` timeline, which the time panel then shows.
+per seed, in seed order, for the first `MOVING_ROBOTS` seeds), on the ``step`` timeline, which the time panel
+then shows.
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ from aqrr.evaluation.recording import (
 from aqrr.learning import variants
 from aqrr.world.scenarios import SCENARIOS
 from aqrr.world.scenarios import scenario as get_scenario
+
+MOVING_ROBOTS = 10
+"""Seeds per variant whose robots move in step with the circles (every seed's path is drawn): a dot per seed
+and step for all 100 would triple the file, to about 13 MB at the study's size."""
 
 
 def _eval_of(run) -> tuple[pd.DataFrame, Sequence[np.ndarray]]:
@@ -170,9 +175,8 @@ def write_greedy_paths(
                 )
                 if get_scenario(scenario).moving and rows:
                     rgb = variant_rgb(variant)
-                    log_robots(
-                        rec, f"{map_root(scenario, map_seed)}/{variant}/robots", table, paths, rows, rgb
-                    )
+                    entity = f"{map_root(scenario, map_seed)}/{variant}/robots"
+                    log_robots(rec, entity, table, paths, rows[:MOVING_ROBOTS], rgb)
     rec.flush()
     rec.disconnect()
     return path

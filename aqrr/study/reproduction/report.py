@@ -8,16 +8,18 @@ A study folder holds, for every (scenario, variant) that the train notebook ran:
     <runs>/<scenario>/<variant>.ipynb the executed train notebook (papermill's metadata gives its wall time)
 
 The scenarios and variants are the registries' main-study ones (`aqrr.world.scenarios.study_scenarios`,
-`aqrr.learning.variants.study_variants`). The tables are computed in `tables` (the greedy
-evaluation by detour in `difficulty`), the claims checked in `claims`, the opening
-summary written by `summary`, the figures drawn in `figures` and the recording in `greedy_recording`;
-this module loads the folder and writes them, with README.md rendered from `aqrr/data/report_readme.md.j2`.
+`aqrr.learning.variants.study_variants`). The tables are computed in `tables` (the greedy evaluation by
+detour in `difficulty`), the claims checked in `claims`, the moving-obstacles section's leads in `moving`,
+the opening summary written by `summary`, the figures drawn in `figures` and the recording in
+`greedy_recording`; this module loads the folder and writes them, with README.md rendered from
+`aqrr/data/report_readme.md.j2`.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,10 +31,10 @@ from aqrr.learning.rundir import RunDir
 from aqrr.study.machine import machine_info
 from aqrr.study.options import Options
 from aqrr.study.paired import ALPHA
-from aqrr.study.reproduction import claims, difficulty, figures, greedy_recording, summary, tables
+from aqrr.study.reproduction import claims, difficulty, figures, greedy_recording, moving, summary, tables
 from aqrr.study.templating import render_template
 from aqrr.study.trainings import STREAK
-from aqrr.world.scenarios import SCENARIOS, study_scenarios
+from aqrr.world.scenarios import SCENARIOS, moving_scenarios, paper_scenarios, study_scenarios
 
 __all__ = ["Run", "load_run", "load_study", "render_notebooks", "render_readme", "write_reproduction_report"]
 
@@ -163,8 +165,11 @@ def write_reproduction_report(
     opt: Options | None = None,
     started: float | None = None,
     render: bool = True,
+    moving_family: Sequence[str] = moving.DEFAULT_FAMILY,
 ) -> Path:
-    """Write reports/: tables/*.md|csv, figures/*.png, notebooks/*.html, README.md; returns README's path."""
+    """Write reports/: tables/*.md|csv, figures/*.png, notebooks/*.html, README.md; returns README's path.
+    ``moving_family``: the measures of the moving-obstacles section's declared family (params.yaml's
+    `moving.family`)."""
     opt = opt or Options()
     started = time.time() if started is None else started
     runs_dir, out = Path(runs_dir), Path(out_dir)
@@ -192,6 +197,11 @@ def write_reproduction_report(
     md["by_detour_paired"] = w.table("greedy_by_detour_paired", detour_diffs) if len(detour_diffs) else ""
     cl = claims.claims(study, opt, ev, imp)
     md["claims"] = w.table("claims", cl, claims.claims_markdown(cl))
+    leads = moving.leads(study, opt, moving_family)
+    if len(leads):
+        moving.to_frame(leads).to_csv(out / "tables" / "moving_leads.csv", index=False)
+        (out / "tables" / "moving_leads.md").write_text(moving.leads_markdown(leads) + "\n")
+    md["moving"] = moving.leads_markdown(leads)
     figs = _figures(study, opt, w)
     evaluated = {key: run for key, run in study.items() if run.eval is not None}
     greedy = (
@@ -209,12 +219,15 @@ def write_reproduction_report(
     report_s = time.time() - started
     tm = pd.concat([tm, pd.DataFrame([{"stage": "report", "wall_s": report_s}])], ignore_index=True)
     md["wall_time"] = w.table("wall_time", tm, tables.timing_markdown(tm))
+    moving_line = moving.headline(leads)
     gist = {
-        "lines": summary.summary(results, abl, detours, detour_diffs),
+        "lines": summary.summary(results, abl, detours, detour_diffs)
+        + ([moving_line] if moving_line else []),
         "categories": summary.by_category(cl),
         "holm": summary.holm_note(cl),
     }
     values = _readme_values(study, opt, md=md, figs=figs, cl=cl, tm=tm, html=html, paper=paper, gist=gist)
+    values["moving"] = _moving_values(moving_family, md["moving"], opt)
     values |= {
         "greedy_recording": greedy is not None,
         "greedy_maps": opt.random_maps_shown,
@@ -259,6 +272,31 @@ def _figures(study, opt: Options, w: _Writer) -> dict[str, str]:
     return figs
 
 
+def _moving_values(family: Sequence[str], table: str, opt: Options) -> dict:
+    """What the moving-obstacles section says of its scenarios and tests."""
+    scenarios = []
+    for s in moving_scenarios():
+        sc = SCENARIOS[s]
+        m = sc.motion
+        scenarios.append(
+            {
+                "name": s,
+                "title": sc.title,
+                "still_twin": sc.still_twin,
+                "motion": f"{m.model}, {m.share:.0%} of the circles, {m.speed[0]:g} to {m.speed[1]:g} m per "
+                f"step, segments of {m.length[0]:g} to {m.length[1]:g} m",
+            }
+        )
+    tested = len(family) * len(scenarios)
+    return {
+        "scenarios": scenarios,
+        "family": [moving.LABELS[f] for f in family],
+        "tests": tested,
+        "margins": {moving.LABELS[k]: opt.rules.margins.get(k) for k in moving.MEASURES},
+        "table": table,
+    }
+
+
 def _train_parameter(study, name: str, default: str = "?") -> str:
     """The values of a train-notebook parameter the stages were run with (papermill records them)."""
     counts = sorted({str(r.notebook.get("parameters", {}).get(name, default)) for r in study.values()})
@@ -284,6 +322,8 @@ def _scenario_values(s: str, md: dict, figs: dict) -> dict:
     return {
         "name": s,
         "paper_table": sc.paper_table,
+        "moving": sc.moving,
+        "title": sc.title,
         "table": md["results"][s],
         "draws_map_seeds": sc.draws_map_seeds,
         "paths_figure": PAPER_PATHS_FIGURE.get(sc.paper_table),
@@ -326,7 +366,7 @@ def _readme_values(study, opt: Options, *, md, figs, cl, tm, html, paper, gist) 
         "method": variants.method(),
         "method_label": variants.label(variants.method()),
         "pooled": tables.POOLED,
-        "scenario_count": tables.count_word(len(study_scenarios())),
+        "scenario_count": tables.count_word(len(paper_scenarios())),
         "paper_variant_count": tables.count_word(len(variants.paper_variants())),
         "scenarios": [_scenario_values(s, md, figs) for s in study_scenarios()],
         "improvement": md["improvement"],

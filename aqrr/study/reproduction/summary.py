@@ -13,7 +13,7 @@ from aqrr.study import paired, stats
 from aqrr.study.reproduction import claims
 from aqrr.study.reproduction.tables import METRIC_LABELS, p_better_column, paired_column
 from aqrr.study.trainings import STREAK
-from aqrr.world.scenarios import study_scenarios
+from aqrr.world.scenarios import paper_scenarios
 
 
 def _cap(text: str) -> str:
@@ -98,7 +98,7 @@ def _ablation(abl: pd.DataFrame) -> list[str]:
     lines = []
     singles, aq, p, d = variants.names("ablation"), variants.method(), p_better_column(), paired_column()
     base = variants.label(variants.BASELINE)
-    for s in study_scenarios():
+    for s in paper_scenarios():
         sub = abl[abl.scenario == s].set_index("variant")
         if aq not in sub.index or not any(v in sub.index for v in singles) or d not in sub:
             continue
@@ -149,7 +149,9 @@ def summary(
     detour_diffs: pd.DataFrame | None = None,
 ) -> list[str]:
     """Where our numbers and the paper's part, as Markdown bullets (the report opens with them; the claims'
-    categories follow, from `by_category`)."""
+    categories follow, from `by_category`). On the paper's scenarios only: the moving ones have their own
+    line (`moving.headline`)."""
+    tables = {s: t for s, t in tables.items() if s in paper_scenarios()}
     lines = _paper_measures(tables)
     time_line = _time_line(tables)
     lines += [time_line] if time_line else []

@@ -27,7 +27,7 @@ from aqrr.learning import variants
 from aqrr.study import paired, stats
 from aqrr.study.options import Options
 from aqrr.study.trainings import STREAK, per_training
-from aqrr.world.scenarios import SCENARIOS, study_scenarios
+from aqrr.world.scenarios import SCENARIOS, paper_scenarios, study_scenarios
 
 # The % improvements over the baseline in reward per step as the paper's text states them (§4.2, after
 # Tables 2 and 3), by paper table. They are not what its tables give (`paper_pct_from_tables` in
@@ -67,7 +67,7 @@ METRIC_LABELS = {
 POOLED_RPS = "reward_per_step_pooled"
 """Reward per step as Σ return / Σ steps (`aqrr.study.trainings`), beside the paper's mean of ratios."""
 POOLED = "both"
-"""The scenario column of the ablation rows pooled over every scenario."""
+"""The scenario column of the ablation rows pooled over the paper's two scenarios (`paper_scenarios`)."""
 
 
 def p_better_column() -> str:
@@ -261,8 +261,8 @@ def improvement(study, opt: Options, paper: pd.DataFrame | None = None) -> pd.Da
 
 
 def ablation(study, opt: Options) -> pd.DataFrame:
-    """The baseline and AQRR's switches one at a time, per scenario and pooled over all (stratified by
-    scenario).
+    """The baseline and AQRR's switches one at a time, per scenario and pooled over the paper's scenarios
+    (stratified by scenario; the moving ones have their own rows and section).
 
     P(variant > baseline) compares per-training average reward per step; the pooled P is the mean over
     scenarios. After those columns: the success rate and the steps of successful episodes over the same
@@ -276,7 +276,7 @@ def ablation(study, opt: Options) -> pd.DataFrame:
         for s in (*study_scenarios(), POOLED):
             if s == POOLED and v == base:  # its only pooled figure would be P against itself
                 continue
-            scen = study_scenarios() if s == POOLED else (s,)
+            scen = paper_scenarios() if s == POOLED else (s,)
             have = [x for x in scen if (x, v) in cache]
             if not have:
                 continue
@@ -349,7 +349,8 @@ def greedy_evaluation(study, opt: Options) -> pd.DataFrame:
     """Success and collision rates (per-training rates, CI over trainings) and, over successful episodes,
     the optimality ratio path length / exact shortest path (to the goal's centre) and the same to the goal
     disc (`goal_disc_ratio`): median and IQM of all of them, with a bootstrap CI that resamples trainings
-    (each with its episodes on every map), as every other interval."""
+    (each with its episodes on every map), as every other interval; on a moving scenario also the median
+    path / time-aware path (`aqrr.world.timed`: the shortest path that dodges the circles as they move)."""
     rows = []
     for (s, v), run in study.items():
         if run.eval is None:
@@ -359,20 +360,22 @@ def greedy_evaluation(study, opt: Options) -> pd.DataFrame:
         trainings = [g for _, g in t.groupby("seed")]
         by_training = [g["optimality_ratio"].to_numpy() for g in trainings]
         by_training_disc = [g["disc_ratio"].to_numpy() for g in trainings]
-        rows.append(
-            {
-                "scenario": s,
-                "variant": v,
-                "maps": int(t["map_seed"].nunique()),
-                "episodes": len(t),
-                "success_rate": stats.mean_ci(per_seed["success"], **opt.boot),
-                "collision_rate": stats.mean_ci(per_seed["collision"], **opt.boot),
-                "ratio_median": stats.cluster_ci(by_training, np.median, **opt.boot),
-                "ratio_iqm": stats.cluster_ci(by_training, stats.iqm, **opt.boot),
-                "disc_ratio_median": stats.cluster_ci(by_training_disc, np.median, **opt.boot),
-                "disc_ratio_iqm": stats.cluster_ci(by_training_disc, stats.iqm, **opt.boot),
-            }
-        )
+        row = {
+            "scenario": s,
+            "variant": v,
+            "maps": int(t["map_seed"].nunique()),
+            "episodes": len(t),
+            "success_rate": stats.mean_ci(per_seed["success"], **opt.boot),
+            "collision_rate": stats.mean_ci(per_seed["collision"], **opt.boot),
+            "ratio_median": stats.cluster_ci(by_training, np.median, **opt.boot),
+            "ratio_iqm": stats.cluster_ci(by_training, stats.iqm, **opt.boot),
+            "disc_ratio_median": stats.cluster_ci(by_training_disc, np.median, **opt.boot),
+            "disc_ratio_iqm": stats.cluster_ci(by_training_disc, stats.iqm, **opt.boot),
+        }
+        if "time_aware_ratio" in t:  # a moving scenario: path over the time-aware path, too
+            by_training_timed = [g["time_aware_ratio"].to_numpy() for g in trainings]
+            row["time_ratio_median"] = stats.cluster_ci(by_training_timed, np.median, **opt.boot)
+        rows.append(row)
     df = pd.DataFrame(rows)
     if df.empty:
         return df

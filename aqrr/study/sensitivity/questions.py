@@ -25,7 +25,8 @@ from aqrr.world import scenarios as world
 
 REFERENCE = "reference"
 """The sweep of the reference arms: every variant a question shows at the study's protocol."""
-SCENARIOS = ("fixed", "random")
+SCENARIOS = world.paper_scenarios()
+"""A question's scenarios unless it names its own (any of the registry's, by name): the paper's two."""
 
 
 @dataclass(frozen=True)
