@@ -135,6 +135,7 @@ def test_the_report_has_the_moving_scenarios_tables_and_section(tmp_path):
     assert ev.loc[("moving_fixed", "aqrr"), "time_ratio_median"] == pytest.approx(1.1)
     assert np.isnan(ev.loc[("fixed", "aqrr"), "time_ratio_median"])
     assert (out / "figures" / "paths_moving_fixed.png").exists()
+    assert "the circles move on the `step` timeline, with the robots of each variant's first 10 seeds" in text
     # The ablation has its rows; the pooled rows stay the paper's scenarios'.
     abl = pd.read_csv(out / "tables" / "ablation.csv")
     assert set(abl["scenario"]) == {"fixed", "moving_fixed", "both"}

@@ -231,6 +231,7 @@ def write_reproduction_report(
     values |= {
         "greedy_recording": greedy is not None,
         "greedy_maps": opt.random_maps_shown,
+        "moving_robots": greedy_recording.MOVING_ROBOTS,
         "greedy_mb": greedy.stat().st_size / 1e6 if greedy is not None else 0.0,
     }
     values["tuning_headline"] = tuning_headline(out)
