@@ -63,16 +63,16 @@ def test_leads_follow_the_numbers():
     assert list(dict.fromkeys(df.index.get_level_values(0))) == ["moving_fixed", "moving_random"]
     # moving_fixed: return +1 (reward per step +0.02) on every seed: leads, after Holm over the six tests.
     row = df.loc[("moving_fixed", "average_return")]
-    assert row["lead"].est.value == pytest.approx(1.0, abs=0.01) and row["label"] == "leads"
+    assert row["lead"].value == pytest.approx(1.0, abs=0.01) and row["label"] == "leads"
     assert row["family"] and row["holm_p"] < 0.05
     assert df.loc[("moving_fixed", "average_reward_per_step"), "label"] == "leads"
     # The still twin's lead is +0.5, so the lead grew by 0.5 when the circles moved.
     assert row["still_twin"] == "fixed"
-    assert row["still_lead"].est.value == pytest.approx(0.5, abs=0.01)
-    assert row["lead_change"].est.value == pytest.approx(0.5, abs=0.01)
+    assert row["still_lead"].value == pytest.approx(0.5, abs=0.01)
+    assert row["lead_change"].value == pytest.approx(0.5, abs=0.01)
     # Greedy path over the time-aware path: 1.1 against 1.2, lower is better; outside the family.
     timed = df.loc[("moving_fixed", "greedy_time_ratio")]
-    assert timed["lead"].est.value == pytest.approx(-0.1) and timed["label"] == "leads (exploratory)"
+    assert timed["lead"].value == pytest.approx(-0.1) and timed["label"] == "leads (exploratory)"
     assert not timed["family"] and np.isnan(timed["holm_p"])
     # moving_random: the same up to noise far inside the margins (1.0 in return, 0.01 in reward per step).
     for m in ("average_return", "average_reward_per_step", "greedy_success"):

@@ -116,7 +116,7 @@ def log_moving_map(
     n, k = len(obstacles), np.arange(max(int(steps), 1))
     rec.log(f"{root}/start", rr.Points2D([m.start], radii=0.4, colors=START_COLOR), static=True)
     rec.log(f"{root}/goal", rr.Points2D([m.goal], radii=0.4, colors=GOAL_COLOR), static=True)
-    ends = [_patrol_segment(obstacles[j], row) for j, row in enumerate(m.motion) if row[3] > 0.0]
+    ends = list(m.patrols().values())
     if ends:
         rec.log(
             f"{root}/patrols", rr.LineStrips2D(ends, colors=PATROL_COLOR, radii=PATROL_WIDTH), static=True
@@ -132,15 +132,6 @@ def log_moving_map(
         indexes=indexes(k) if indexes else [rr.TimeColumn("step", sequence=k)],
         columns=rr.Points2D.columns(positions=centres.reshape(-1, 2)).partition([n] * len(k)),
     )
-
-
-def _patrol_segment(circle, row) -> np.ndarray:
-    """The two ends of a patrolling circle's segment (aqrr.world.motion: it starts ``phase`` along its
-    out-and-back cycle, at step 0 ``length - |length - phase|`` from the first end)."""
-    ux, uy, length, _, phase = row
-    back = length - abs(length - phase)
-    a = np.array([circle[0] - back * ux, circle[1] - back * uy])
-    return np.array([a, a + length * np.array([ux, uy])])
 
 
 def _trace_indexes(trace: dict) -> Callable:

@@ -69,6 +69,14 @@ class Map:
             out[j, 0], out[j, 1] = out[j, 0] + d * ux, out[j, 1] + d * uy
         return out
 
+    def patrols(self) -> dict[int, np.ndarray]:
+        """Each patrolling circle's segment, by circle index: the ends of the line its centre runs along,
+        a (2, 2) array (none on a still map)."""
+        if self.motion is None:
+            return {}
+        ends = {j: _patrol_ends(self.obstacles, self.motion, j) for j in range(len(self.motion))}
+        return {j: np.reshape(e, (2, 2)) for j, e in ends.items() if self.motion[j, 3] > 0.0}
+
 
 def _frozen(a) -> np.ndarray:
     a = np.array(a, dtype=float)

@@ -44,16 +44,10 @@ def draw_patrols(ax, m) -> None:
     a still figure draws the circles where they start."""
     from matplotlib.patches import Circle
 
-    if m.motion is None:
-        return
-    for (x, y, r), (ux, uy, length, speed, phase) in zip(m.obstacles, m.motion, strict=True):
-        if speed == 0.0:
-            continue
-        back = length - abs(length - phase)  # how far from the segment's first end it starts
-        a = np.array([x - back * ux, y - back * uy])
-        b = a + length * np.array([ux, uy])
+    for j, (a, b) in m.patrols().items():
         ax.plot([a[0], b[0]], [a[1], b[1]], ":", color="0.3", lw=1)
         for c in (a, b):
+            r = m.obstacles[j, 2]
             ax.add_patch(Circle(tuple(c), r, facecolor="0.6", alpha=0.25, edgecolor="0.4", linestyle=":"))
 
 

@@ -107,12 +107,12 @@ def leads(study, opt: Options, family: Sequence[str] = DEFAULT_FAMILY) -> pd.Dat
                     "family": tested,
                     base: float(cache[(s, base)][measure].mean()),
                     aq: float(cache[(s, aq)][measure].mean()),
-                    "lead": pair,
+                    "lead": pair.est,
                     "verdict": WORDS.get(v, v),
                     "p_value": verdicts.p_value(pair, v, margin),
                     "still_twin": twin or "",
-                    "still_lead": twin_pair,
-                    "lead_change": change,
+                    "still_lead": twin_pair.est,
+                    "lead_change": change.est,
                 }
             )
     df = pd.DataFrame(rows)
@@ -134,38 +134,35 @@ def _label(r, alpha: float) -> str:
     return f"{r.verdict}, not after Holm" if rejects and not r.holm_p < alpha else r.verdict
 
 
+def _fmt(est) -> str:
+    """A paired estimate as the tables print one, with its pairs; empty without one."""
+    pair = paired.Paired(est)
+    return pair.fmt() if pair.ok else ""
+
+
 def leads_markdown(df: pd.DataFrame) -> str:
     """The leads as the report prints them: one row per scenario and measure."""
     if df.empty:
         return "(no moving scenario was run)"
     aq, base = variants.method(), variants.BASELINE
+    still = [
+        f"{t}: {_fmt(e)}" if _fmt(e) else "" for t, e in zip(df["still_twin"], df["still_lead"], strict=True)
+    ]
     show = pd.DataFrame(
         {
             "scenario": df["scenario"],
             "measure": df["measure"].map(LABELS),
             variants.label(base): df[base].map(lambda x: f"{x:.3f}"),
             variants.label(aq): df[aq].map(lambda x: f"{x:.3f}"),
-            "lead (paired)": df["lead"].map(lambda p: p.fmt()),
+            "lead (paired)": df["lead"].map(paired.Paired).map(paired.Paired.fmt),
             "verdict": df["label"],
             "p value": df["p_value"].map(verdicts.fmt_p),
             "holm p": df["holm_p"].map(verdicts.fmt_p),
-            "still twin's lead": [
-                f"{t}: {p.fmt()}" if p.ok else ""
-                for t, p in zip(df["still_twin"], df["still_lead"], strict=True)
-            ],
-            "change from it": df["lead_change"].map(lambda p: p.fmt() if p.ok else ""),
+            "still twin's lead": still,
+            "change from it": df["lead_change"].map(_fmt),
         }
     )
     return show.to_markdown(index=False, disable_numparse=True)
-
-
-def to_frame(df: pd.DataFrame) -> pd.DataFrame:
-    """The leads as numbers (for CSV): every paired estimate as value, low, high."""
-    out = df.drop(columns=["lead", "still_lead", "lead_change"]).copy()
-    for c in ("lead", "still_lead", "lead_change"):
-        for suffix, attr in (("", "value"), ("_low", "low"), ("_high", "high")):
-            out[c + suffix] = [getattr(p.est, attr) for p in df[c]]
-    return out
 
 
 def headline(df: pd.DataFrame) -> str | None:
@@ -175,7 +172,9 @@ def headline(df: pd.DataFrame) -> str | None:
     fam = df[df["family"]]
     parts = []
     for s, sub in fam.groupby("scenario", sort=False):
-        cells = ", ".join(f"{LABELS[r.measure]} {r.lead.fmt()}: {r.label}" for r in sub.itertuples())
+        cells = ", ".join(
+            f"{LABELS[r.measure]} {paired.Paired(r.lead).fmt()}: {r.label}" for r in sub.itertuples()
+        )
         parts.append(f"{s}: {cells}")
     return (
         f"- Moving obstacles (the paper's future work; section 7): {variants.label(variants.method())} minus "

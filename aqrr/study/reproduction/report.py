@@ -198,10 +198,9 @@ def write_reproduction_report(
     cl = claims.claims(study, opt, ev, imp)
     md["claims"] = w.table("claims", cl, claims.claims_markdown(cl))
     leads = moving.leads(study, opt, moving_family)
-    if len(leads):
-        moving.to_frame(leads).to_csv(out / "tables" / "moving_leads.csv", index=False)
-        (out / "tables" / "moving_leads.md").write_text(moving.leads_markdown(leads) + "\n")
     md["moving"] = moving.leads_markdown(leads)
+    if len(leads):
+        w.table("moving_leads", leads, md["moving"])
     figs = _figures(study, opt, w)
     evaluated = {key: run for key, run in study.items() if run.eval is not None}
     greedy = (
